@@ -1,0 +1,1 @@
+"""The `delan` command line and the paper's experiments (top layer)."""

@@ -1,0 +1,1 @@
+"""Torch models (DeLaN, HNN, FF-NN, system identification), losses, training and metrics."""
