@@ -1,0 +1,77 @@
+"""Gather a sweep's task records into ``results.json`` and ``report.md`` (mean ± std over seeds)."""
+
+from __future__ import annotations
+
+import json
+import math
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+
+
+def _per_seed_values(metric) -> list[float] | None:
+    """Per-seed values of a metric stored as ``{"per_seed": [...]}``, a list, or a number."""
+    if isinstance(metric, dict) and "per_seed" in metric:
+        return [float(v) for v in metric["per_seed"]]
+    if isinstance(metric, list) and all(isinstance(v, int | float) for v in metric):
+        return [float(v) for v in metric]
+    if isinstance(metric, int | float):
+        return [float(metric)]
+    return None
+
+
+def _fmt(values: list[float]) -> str:
+    a = np.asarray(values, dtype=float)
+    finite = a[np.isfinite(a)]
+    if finite.size == 0:
+        return "n/a"
+    mean, std = float(finite.mean()), float(finite.std())
+    digits = 2 if abs(mean) >= 1e-2 and abs(mean) < 1e3 else None
+    text = f"{mean:.{digits}f} ± {std:.{digits}f}" if digits else f"{mean:.2e} ± {std:.1e}"
+    if finite.size < a.size:
+        text += f" ({a.size - finite.size} non-finite)"
+    return text
+
+
+def group_key(record: dict) -> tuple:
+    cfg = record["config"]
+    hp = ", ".join(f"{k}={v}" for k, v in sorted(cfg.get("hparams", {}).items()))
+    return (cfg["system"], cfg["dataset"], cfg["model"], hp)
+
+
+def summarise(records: list[dict]) -> dict[tuple, dict[str, list[float]]]:
+    """Per (system, dataset, model, hparams): each metric's per-seed values over all seed groups."""
+    table: dict[tuple, dict[str, list[float]]] = defaultdict(lambda: defaultdict(list))
+    for record in records:
+        for name, metric in record["metrics"].items():
+            values = _per_seed_values(metric)
+            if values is not None:
+                table[group_key(record)][name].extend(values)
+    return table
+
+
+def write_report(out: Path, records: list[dict], failed: dict[str, str], title: str) -> tuple[Path, Path]:
+    """Write ``out/results.json`` (the task records) and ``out/report.md``; return both paths."""
+    out = Path(out)
+    results = out / "results.json"
+    results.write_text(json.dumps(sorted(records, key=lambda r: r["task_id"]), indent=1))
+    table = summarise(records)
+    metrics = sorted({m for per in table.values() for m in per})
+    lines = [f"# Sweep {title}", "", f"{len(records)} tasks done, {len(failed)} failed.", ""]
+    if table:
+        lines.append("| system | data set | model | hyper-parameters | seeds | " + " | ".join(metrics) + " |")
+        lines.append("|" + "---|" * (5 + len(metrics)))
+        for key in sorted(table):
+            per = table[key]
+            n_seeds = max((len(v) for v in per.values()), default=0)
+            cells = [_fmt(per[m]) if m in per else "—" for m in metrics]
+            lines.append("| " + " | ".join([*key[:3], key[3] or "—", str(n_seeds), *cells]) + " |")
+    if failed:
+        lines += ["", "## Failed tasks", ""] + [f"- `{tid}`: {err}" for tid, err in sorted(failed.items())]
+    wall = [r.get("wall_s", math.nan) for r in records]
+    if wall:
+        lines += ["", f"Task wall time: total {np.nansum(wall):.1f} s, max {np.nanmax(wall):.1f} s."]
+    report = out / "report.md"
+    report.write_text("\n".join(lines) + "\n")
+    return results, report

@@ -1,0 +1,149 @@
+"""Sweeps: local and Ray engines agree, a killed worker is retried, finished work is never redone."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from experiments.sweep import SweepConfigError, expand_cells, load_sweep_config, read_result, run_sweep
+
+ROOT = Path(__file__).resolve().parents[1]
+
+SYSID_SWEEP = """
+[sweep]
+name = "t"
+seeds = [0, 1]
+seed_groups = 2
+[grid]
+system = ["pendulum2"]
+model = ["sysid"]
+dataset = ["character"]
+[fixed]
+epochs = 1
+"""
+
+TRAIN_SWEEP = """
+[sweep]
+name = "t"
+seeds = [0, 1]
+retries = 2
+[grid]
+system = ["pendulum2"]
+model = ["ffnn", "delan-structured"]
+dataset = ["character"]
+[grid.hparams]
+width = [16]
+[fixed]
+epochs = EPOCHS
+"""
+
+
+def write(tmp_path: Path, text: str) -> Path:
+    path = tmp_path / "sweep.toml"
+    path.write_text(text)
+    return path
+
+
+def metrics_by_task(records):
+    return {r["task_id"]: r["metrics"] for r in records}
+
+
+def test_cells_cover_the_grid_and_seed_groups(tmp_path):
+    cfg = load_sweep_config(write(tmp_path, TRAIN_SWEEP.replace("EPOCHS", "3")))
+    cells = expand_cells(cfg)
+    assert [c["model"] for c in cells] == ["ffnn", "delan-structured"]
+    assert len({c["task_id"] for c in cells}) == 2
+    cfg2 = load_sweep_config(write(tmp_path, SYSID_SWEEP))
+    assert [c["seeds"] for c in expand_cells(cfg2)] == [[0, 1], [2, 3]]
+
+
+def test_rerun_does_no_work_and_a_corrupt_result_is_recomputed(tmp_path):
+    cfg = load_sweep_config(write(tmp_path, SYSID_SWEEP))
+    first = run_sweep(cfg, tmp_path / "out")
+    assert (first.ran, first.skipped, first.failed) == (2, 0, {})
+    again = run_sweep(cfg, tmp_path / "out")
+    assert (again.ran, again.skipped) == (0, 2)
+    cell = expand_cells(cfg)[1]
+    path = tmp_path / "out" / "tasks" / cell["task_id"] / "result.json"
+    path.write_text(path.read_text().replace('"mean"', '"maen"', 1))
+    assert read_result(tmp_path / "out", cell) is None
+    repaired = run_sweep(cfg, tmp_path / "out")
+    assert (repaired.ran, repaired.skipped) == (1, 1)
+    assert metrics_by_task(repaired.records) == metrics_by_task(first.records)
+
+
+@pytest.mark.parametrize(
+    ("text", "message"),
+    [
+        (
+            "[sweep]\nname = 'x'\n[grid]\nsystem = ['pendulum2']\n",
+            r"\[grid\] is missing \['model', 'dataset'\]",
+        ),
+        ("[grid\n", "invalid TOML"),
+        (
+            "[grid]\nsystem=['pendulum2']\nmodel=[]\ndataset=['character']\n",
+            "'model' must be a non-empty list",
+        ),
+        (
+            "[grid]\nsystem=['p']\nmodel=['m']\ndataset=['d']\nwidth=[1]\n",
+            r"unknown \[grid\] keys \['width'\]",
+        ),
+    ],
+)
+def test_bad_config_is_named(tmp_path, text, message):
+    with pytest.raises(SweepConfigError, match=message):
+        load_sweep_config(write(tmp_path, text))
+
+
+def test_unknown_engine_is_named(tmp_path):
+    cfg = load_sweep_config(write(tmp_path, SYSID_SWEEP))
+    with pytest.raises(SweepConfigError, match="unknown engine 'dask'"):
+        run_sweep(cfg, tmp_path / "out", engine="dask")
+
+
+@pytest.mark.slow
+def test_ray_engine_gives_the_local_engines_numbers(tmp_path):
+    cfg = load_sweep_config(write(tmp_path, TRAIN_SWEEP.replace("EPOCHS", "3")))
+    local = run_sweep(cfg, tmp_path / "local")
+    import ray
+
+    try:
+        remote = run_sweep(cfg, tmp_path / "ray", engine="ray", workers=2)
+    finally:
+        ray.shutdown()
+    assert not local.failed and not remote.failed
+    assert metrics_by_task(remote.records) == metrics_by_task(local.records)
+    assert {r["pid"] for r in remote.records}.isdisjoint({os.getpid()})
+
+
+@pytest.mark.slow
+def test_killed_worker_is_retried_without_duplicates(tmp_path):
+    config = write(tmp_path, TRAIN_SWEEP.replace("EPOCHS", "400"))
+    out = tmp_path / "out"
+    cmd = [sys.executable, "-m", "experiments.cli", "sweep", str(config), "--engine", "ray", "--workers", "2",
+           "--out", str(out)]  # fmt: skip
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    killed = None
+    deadline = time.time() + 240
+    while killed is None and time.time() < deadline and proc.poll() is None:
+        for marker in out.glob("tasks/*/running.json"):
+            if not (marker.parent / "result.json").exists():
+                pid = json.loads(marker.read_text())["pid"]
+                os.kill(pid, signal.SIGKILL)
+                killed = (marker.parent.name, pid)
+                break
+        time.sleep(0.2)
+    output, _ = proc.communicate(timeout=600)
+    assert killed is not None, output
+    assert proc.returncode == 0, output
+    records = json.loads((out / "results.json").read_text())
+    assert len(records) == 2 and len({r["task_id"] for r in records}) == 2
+    retried = next(r for r in records if r["task_id"] == killed[0])
+    assert retried["pid"] != killed[1]
