@@ -20,7 +20,7 @@ def _builder_from_file(path: Path) -> newton.ModelBuilder:
         if path.suffix.lower() == ".urdf":
             b.add_urdf(str(path), floating=False)
         else:
-            b.add_mjcf(str(path), floating=False)
+            b.add_mjcf(str(path))  # joints as the file defines them (a root hinge stays a hinge)
     except Exception as exc:  # the parsers raise many kinds; name the file and the cause
         raise RobotFileError(f"{path}: cannot parse robot file: {type(exc).__name__}: {exc}") from exc
     return b

@@ -209,10 +209,22 @@ TWO_LINK_URDF = """<?xml version="1.0"?>
 """
 
 
-def test_urdf_robot_loads_through_the_same_interface(tmp_path, systems):
-    """A URDF copy of pendulum2's links gives pendulum2's mass matrix (gravity-independent)."""
-    path = tmp_path / "twolink.urdf"
-    path.write_text(TWO_LINK_URDF)
+TWO_LINK_MJCF = """<mujoco model="twolink"><worldbody>
+  <body name="l1"><joint name="q1" type="hinge" axis="0 0 1"/>
+    <inertial pos="0.5 0 0" mass="0.75" diaginertia="0.167614 0.167614 0.167614"/>
+    <body name="l2" pos="1 0 0"><joint name="q2" type="hinge" axis="0 0 1"/>
+      <inertial pos="1 0 0" mass="0.5" diaginertia="0.017615 0.017615 0.017615"/></body>
+  </body></worldbody></mujoco>
+"""
+
+
+@pytest.mark.parametrize(
+    ("filename", "text"), [("twolink.urdf", TWO_LINK_URDF), ("twolink.xml", TWO_LINK_MJCF)]
+)
+def test_robot_file_loads_through_the_same_interface(tmp_path, systems, filename, text):
+    """A URDF/MJCF copy of pendulum2's links gives pendulum2's mass matrix (gravity-independent)."""
+    path = tmp_path / filename
+    path.write_text(text)
     s = sim.load_system(path)
     assert s.n_dof == 2 and s.joint_names == ("q1", "q2")
     q, qd, qdd = random_states(systems["pendulum2"], 64, seed=8)
