@@ -1,0 +1,344 @@
+"""Warp DeLaN / HNN kernels against the plain-torch reference, finite differences and physics."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+import warp as wp
+
+from learners.reference import (
+    MLPSpec,
+    StructuredHamiltonianRef,
+    StructuredLagrangianRef,
+    init_params,
+    param_names,
+)
+from learners.reference import rollout as ref_rollout
+from warp_kernels.errors import KernelShapeError
+from warp_kernels.rollout import rollout, rollout_vjp
+from warp_kernels.structured import StructuredModel
+
+TOL_F64 = 1e-10  # absolute, float64 kernels vs float64 reference
+TOL_F32 = 2e-4  # relative to max(1, |reference|), float32 kernels vs float64 reference (same weights)
+TOL_GRAD_F64 = 1e-9  # relative, hand-written adjoints vs torch autograd
+TOL_FD = 1e-6  # relative, adjoints vs central finite differences
+FD_STEP = 1e-6
+ORDER_RANGE = (3.5, 4.7)  # observed energy-error order of RK4 must be ~4
+
+wp.config.quiet = True
+wp.init()
+
+
+def _spec(n: int, act: str = "softplus", shared: bool = True, width: int = 12, depth: int = 2) -> MLPSpec:
+    return MLPSpec(
+        n_dof=n,
+        width=width,
+        depth=depth,
+        activation=act,
+        sincos=tuple(j % 2 == 0 for j in range(n)),
+        alpha=1.0,
+        eps=0.05,
+        shared_trunk=shared,
+    )
+
+
+def _W(t: torch.Tensor) -> wp.array:
+    return wp.from_torch(t.detach().contiguous())
+
+
+def _T(a: wp.array) -> torch.Tensor:
+    return wp.to_torch(a).clone()
+
+
+def _pair(spec: MLPSpec, kind: str, dtype: torch.dtype = torch.float64, seeds=(3, 4)):
+    """(reference in float64, Warp model in dtype) sharing weights (rounded to dtype)."""
+    params = init_params(spec, list(seeds), dtype)
+    cls = StructuredLagrangianRef if kind == "lagrangian" else StructuredHamiltonianRef
+    ref = cls(spec, params={k: v.double() for k, v in params.items()})
+    return ref, StructuredModel(spec, {k: _W(v) for k, v in params.items()}, kind)
+
+
+def _states(s: int, b: int, n: int, seed: int = 0) -> list[torch.Tensor]:
+    gen = torch.Generator().manual_seed(seed)
+    return [torch.randn(s, b, n, generator=gen, dtype=torch.float64) for _ in range(3)]
+
+
+def _close(got: torch.Tensor, want: torch.Tensor, dtype: torch.dtype) -> None:
+    got, want = got.double(), want.detach().double()
+    if dtype == torch.float64:
+        assert (got - want).abs().max().item() < TOL_F64
+    else:
+        scale = max(1.0, want.abs().max().item())
+        assert (got - want).abs().max().item() < TOL_F32 * scale
+
+
+# --------------------------------------------------------------------------- model evaluation
+CASES = [(n, act, dt) for n in (1, 2, 4, 7) for act in ("softplus", "tanh") for dt in ("f32", "f64")]
+
+
+@pytest.mark.parametrize(("n", "act", "dt"), CASES)
+def test_lagrangian_quantities_match_reference(n: int, act: str, dt: str) -> None:
+    dtype = torch.float32 if dt == "f32" else torch.float64
+    spec = _spec(n, act, shared=n % 2 == 0)
+    ref, wm = _pair(spec, "lagrangian", dtype, seeds=(3, 4, 5))
+    q, qd, tau = _states(3, 6, n)
+    c = lambda t: _W(t.to(dtype))  # noqa: E731
+    qdd_ref = ref.forward(q, qd, tau)
+    hqdd, cor, g = ref.decomposition(q, qd, qdd_ref)
+    _close(_T(wm.forward(c(q), c(qd), c(tau))), qdd_ref, dtype)
+    got = wm.decomposition(c(q), c(qd), c(qdd_ref))
+    for a, b in zip(got, (hqdd, cor, g, tau), strict=True):
+        _close(_T(a), b, dtype)
+    _close(_T(wm.inverse(c(q), c(qd), c(qdd_ref))), tau, dtype)
+    _close(_T(wm.mass_matrix(c(q))), ref.mass_matrix(q), dtype)
+    for a, b in zip(wm.energy(c(q), c(qd)), ref.energy(q, qd), strict=True):
+        _close(_T(a), b, dtype)
+
+
+@pytest.mark.parametrize(("n", "act", "dt"), CASES)
+def test_hamiltonian_quantities_match_reference(n: int, act: str, dt: str) -> None:
+    dtype = torch.float32 if dt == "f32" else torch.float64
+    spec = _spec(n, act, shared=n % 2 == 1)
+    ref, wm = _pair(spec, "hamiltonian", dtype)
+    q, p, tau = _states(2, 5, n, seed=1)
+    c = lambda t: _W(t.to(dtype))  # noqa: E731
+    qdot_ref, pdot_ref = ref.forward(q, p, tau)
+    qdot, pdot = wm.forward(c(q), c(p), c(tau))
+    _close(_T(qdot), qdot_ref, dtype)
+    _close(_T(pdot), pdot_ref, dtype)
+    _close(_T(wm.inverse(c(q), c(p), c(pdot_ref))), tau, dtype)
+    for a, b in zip(wm.energy(c(q), c(p)), ref.energy(q, p), strict=True):
+        _close(_T(a), b, dtype)
+    if dtype == torch.float64:
+        _close(_T(wm.mass_matrix(c(q))), ref.mass_matrix(q), dtype)
+
+
+# --------------------------------------------------------------------------- adjoints
+def _autograd(loss: torch.Tensor, inputs: list[torch.Tensor]) -> list[torch.Tensor]:
+    got = torch.autograd.grad(loss, inputs, allow_unused=True)
+    return [torch.zeros_like(x) if g is None else g for g, x in zip(got, inputs, strict=True)]
+
+
+def _assert_grads(got: list[torch.Tensor], want: list[torch.Tensor], tol: float = TOL_GRAD_F64) -> None:
+    for a, b in zip(got, want, strict=True):
+        assert a.shape == b.shape
+        assert (a - b).abs().max().item() <= tol * (1.0 + b.abs().max().item())
+
+
+@pytest.mark.parametrize("kind", ["lagrangian", "hamiltonian"])
+@pytest.mark.parametrize(
+    ("n", "act", "shared"),
+    [(1, "tanh", True), (2, "softplus", False), (4, "tanh", False), (7, "softplus", True)],
+)
+def test_dynamics_vjp_matches_autograd(kind: str, n: int, act: str, shared: bool) -> None:
+    ref, wm = _pair(_spec(n, act, shared), kind)
+    q, v, tau = (t.requires_grad_(True) for t in _states(2, 4, n, seed=2))
+    adj_x, adj_v, _ = _states(2, 4, n, seed=3)
+    dx, dv = ref.state_derivative(q, v, tau)
+    names = param_names(ref.spec)
+    want = _autograd((dx * adj_x).sum() + (dv * adj_v).sum(), [q, v, tau] + [ref.params[k] for k in names])
+    out = [wp.zeros((2, 4, n), dtype=wp.float64) for _ in range(3)]
+    wm.deriv_vjp(_W(q), _W(v), _W(tau), None, _W(adj_x), _W(adj_v), *out)
+    _assert_grads([_T(a) for a in out] + [_T(wm.grads[k]) for k in names], want)
+
+
+@pytest.mark.parametrize("kind", ["lagrangian", "hamiltonian"])
+@pytest.mark.parametrize(("n", "act"), [(1, "softplus"), (3, "tanh"), (7, "tanh")])
+def test_inverse_vjp_matches_autograd(kind: str, n: int, act: str) -> None:
+    ref, wm = _pair(_spec(n, act, shared=n != 3), kind)
+    q, v, a = (t.requires_grad_(True) for t in _states(2, 4, n, seed=4))
+    adj_tau = _states(2, 4, n, seed=5)[0]
+    names = param_names(ref.spec)
+    want = _autograd((ref.inverse(q, v, a) * adj_tau).sum(), [q, v, a] + [ref.params[k] for k in names])
+    out = [wp.zeros((2, 4, n), dtype=wp.float64) for _ in range(3)]
+    wm.inverse_vjp(_W(q), _W(v), _W(a), _W(adj_tau), *out)
+    _assert_grads([_T(x) for x in out] + [_T(wm.grads[k]) for k in names], want)
+
+
+# --------------------------------------------------------------------------- rollouts
+def _traj_inputs(s: int, b: int, t: int, n: int, seed: int = 6):
+    gen = torch.Generator().manual_seed(seed)
+    x0 = 0.5 * torch.randn(s, b, n, generator=gen, dtype=torch.float64)
+    v0 = 0.5 * torch.randn(s, b, n, generator=gen, dtype=torch.float64)
+    tau = torch.randn(s, b, t, n, generator=gen, dtype=torch.float64)
+    return x0, v0, tau
+
+
+@pytest.mark.parametrize("kind", ["lagrangian", "hamiltonian"])
+@pytest.mark.parametrize(
+    ("method", "substeps"), [("rk4", 1), ("rk4", 3), ("euler", 2), ("symplectic_euler", 1)]
+)
+def test_rollout_and_its_gradient_match_torch(kind: str, method: str, substeps: int) -> None:
+    ref, wm = _pair(_spec(2, "softplus", shared=kind == "lagrangian"), kind)
+    x0, v0, tau = (t.requires_grad_(True) for t in _traj_inputs(2, 3, 10, 2))
+    xr, vr = ref_rollout(ref, x0, v0, tau, 0.01, substeps, method)
+    xs, vs = rollout(wm, _W(x0), _W(v0), _W(tau), 0.01, substeps, method)
+    _close(_T(xs), xr, torch.float64)
+    _close(_T(vs), vr, torch.float64)
+    gen = torch.Generator().manual_seed(7)
+    ax, av = (
+        torch.randn(xr.shape, generator=gen, dtype=torch.float64),
+        torch.randn(vr.shape, generator=gen, dtype=torch.float64),
+    )
+    names = param_names(ref.spec)
+    want = _autograd((xr * ax).sum() + (vr * av).sum(), [x0, v0, tau] + [ref.params[k] for k in names])
+    got = rollout_vjp(wm, _W(tau), 0.01, xs, vs, _W(ax), _W(av), substeps, method)
+    _assert_grads([_T(a) for a in got] + [_T(wm.grads[k]) for k in names], want)
+
+
+@pytest.mark.parametrize("kind", ["lagrangian", "hamiltonian"])
+def test_rollout_gradient_matches_central_differences(kind: str) -> None:
+    """d loss / d (every weight tensor, x0, v0) through 10 RK4 steps vs central differences (f64)."""
+    spec = _spec(2, "tanh", shared=kind == "hamiltonian", width=8)
+    params = init_params(spec, [11, 12], torch.float64)
+    x0, v0, tau = _traj_inputs(2, 3, 10, 2, seed=8)
+    gen = torch.Generator().manual_seed(9)
+    wx = torch.randn(2, 3, 11, 2, generator=gen, dtype=torch.float64)
+
+    def loss(p: dict[str, torch.Tensor], x: torch.Tensor, v: torch.Tensor, grads: bool = False):
+        m = StructuredModel(spec, {k: _W(t) for k, t in p.items()}, kind)
+        xs, vs = rollout(m, _W(x), _W(v), _W(tau), 0.02)
+        val = float(((_T(xs) * wx).sum() + 0.5 * (_T(vs) ** 2).sum()).item())
+        if not grads:
+            return val, None
+        a0, b0, _ = rollout_vjp(m, _W(tau), 0.02, xs, vs, _W(wx), vs, 1, "rk4")
+        return val, {"x0": _T(a0), "v0": _T(b0), **{k: _T(m.grads[k]) for k in p}}
+
+    _, g = loss(params, x0, v0, grads=True)
+    targets = {**{k: params[k] for k in params}, "x0": x0, "v0": v0}
+    for name, base in targets.items():
+        d = torch.randn(base.shape, generator=gen, dtype=torch.float64)
+
+        def shifted(sign: float, name=name, base=base, d=d) -> float:
+            p = dict(params)
+            x, v = x0, v0
+            moved = base + sign * FD_STEP * d
+            if name == "x0":
+                x = moved
+            elif name == "v0":
+                v = moved
+            else:
+                p[name] = moved
+            return loss(p, x, v)[0]
+
+        fd = (shifted(1.0) - shifted(-1.0)) / (2.0 * FD_STEP)
+        ad = float((g[name] * d).sum())
+        assert abs(fd - ad) <= TOL_FD * max(1.0, abs(ad)), name
+
+
+# --------------------------------------------------------------------------- physics
+def test_mass_matrix_is_spd_for_any_weights() -> None:
+    spec = _spec(5, "tanh", width=10)
+    params = {k: 20.0 * v for k, v in init_params(spec, [1, 2, 3], torch.float64).items()}
+    wm = StructuredModel(spec, {k: _W(v) for k, v in params.items()}, "lagrangian")
+    q = 10.0 * _states(3, 64, 5, seed=10)[0]
+    h = _T(wm.mass_matrix(_W(q))).numpy()
+    assert np.allclose(h, np.swapaxes(h, -1, -2), rtol=0, atol=1e-12 * np.abs(h).max())
+    assert np.linalg.eigvalsh(h).min() >= spec.eps * (1.0 - 1e-9)
+
+
+@pytest.mark.parametrize("kind", ["lagrangian", "hamiltonian"])
+def test_energy_is_conserved_to_fourth_order_along_rk4(kind: str) -> None:
+    spec = _spec(2, "softplus", width=16)
+    params = init_params(spec, [21], torch.float64)
+    wm = StructuredModel(spec, {k: _W(v) for k, v in params.items()}, kind)
+    x0, v0, _ = _traj_inputs(1, 8, 1, 2, seed=11)
+    horizon = 1.0
+    errors = []
+    for steps in (25, 50, 100):
+        tau = torch.zeros(1, 8, steps, 2, dtype=torch.float64)
+        xs, vs = rollout(wm, _W(x0), _W(v0), _W(tau), horizon / steps)
+        e0 = sum(_T(a) for a in wm.energy(_W(x0), _W(v0)))
+        e1 = sum(_T(a) for a in wm.energy(_W(_T(xs)[:, :, -1]), _W(_T(vs)[:, :, -1])))
+        errors.append((e1 - e0).abs().max().item())
+    orders = [math.log2(errors[i] / errors[i + 1]) for i in range(2)]
+    assert errors[-1] < 1e-6
+    for order in orders:
+        assert ORDER_RANGE[0] <= order <= ORDER_RANGE[1], (errors, orders)
+
+
+@pytest.mark.parametrize("kind", ["lagrangian", "hamiltonian"])
+def test_forward_of_inverse_is_identity(kind: str) -> None:
+    _, wm = _pair(_spec(4, "tanh"), kind)
+    q, v, a = _states(2, 16, 4, seed=12)
+    tau = wm.inverse(_W(q), _W(v), _W(a))
+    out = wm.forward(_W(q), _W(v), tau)
+    back = out if kind == "lagrangian" else out[1]
+    assert (_T(back) - a).abs().max().item() < TOL_F64 * 10
+
+
+def test_seeds_are_independent() -> None:
+    spec = _spec(3, "softplus", shared=False)
+    params = init_params(spec, [1, 2, 3], torch.float64)
+    alone = init_params(spec, [2], torch.float64)
+    assert all(torch.equal(params[k][1], alone[k][0]) for k in params)
+    x0, v0, tau = _traj_inputs(3, 4, 5, 3, seed=13)
+
+    def run(p: dict[str, torch.Tensor]):
+        m = StructuredModel(spec, {k: _W(t) for k, t in p.items()}, "lagrangian")
+        xs, vs = rollout(m, _W(x0), _W(v0), _W(tau), 0.01)
+        rollout_vjp(m, _W(tau), 0.01, xs, vs, xs, vs)
+        return _T(xs), {k: _T(g) for k, g in m.grads.items()}
+
+    xs_a, g_a = run(params)
+    moved = {k: v.clone() for k, v in params.items()}
+    for v in moved.values():
+        v[1] += 0.1
+    xs_b, g_b = run(moved)
+    for k in (0, 2):
+        assert torch.equal(xs_a[k], xs_b[k])
+        assert all(torch.equal(g_a[name][k], g_b[name][k]) for name in g_a)
+    assert (xs_a[1] - xs_b[1]).abs().max() > 1e-5
+    assert all((g_a[name][1] - g_b[name][1]).abs().max() > 0 for name in g_a if name != "vnet_bh")
+
+
+# --------------------------------------------------------------------------- guards
+def test_mismatched_state_shape_raises_named_error() -> None:
+    _, wm = _pair(_spec(2), "lagrangian")
+    q, qd, tau = _states(2, 4, 2)
+    with pytest.raises(KernelShapeError, match="qd"):
+        wm.decomposition(_W(q), _W(qd[:, :3]), _W(tau))
+    with pytest.raises(KernelShapeError, match=r"\(2, 4, 2\)"):
+        wm.forward(_W(q), _W(qd), _W(tau[:1]))
+    with pytest.raises(KernelShapeError, match="dtype"):
+        wm.forward(_W(q), _W(qd.float()), _W(tau))
+
+
+def test_bad_rollout_arguments_raise() -> None:
+    _, wm = _pair(_spec(2), "hamiltonian")
+    x0, v0, tau = _traj_inputs(2, 3, 4, 2)
+    with pytest.raises(KernelShapeError, match="method"):
+        rollout(wm, _W(x0), _W(v0), _W(tau), 0.01, method="leapfrog")
+    with pytest.raises(KernelShapeError, match="tau"):
+        rollout(wm, _W(x0), _W(v0), _W(tau[:, :, :, :1]), 0.01)
+    with pytest.raises(KernelShapeError, match="params"):
+        StructuredModel(_spec(3), {k: _W(v) for k, v in init_params(_spec(2), [0]).items()})
+
+
+def test_spec_refuses_relu_and_too_many_dofs() -> None:
+    with pytest.raises(ValueError, match="activation"):
+        MLPSpec(n_dof=2, activation="relu")
+    with pytest.raises(ValueError, match="1..7"):
+        MLPSpec(n_dof=8)
+
+
+@pytest.mark.parametrize("kind", ["lagrangian", "hamiltonian"])
+@pytest.mark.parametrize("what", ["forward", "inverse"])
+def test_recorded_call_equals_direct_call(kind: str, what: str) -> None:
+    _, wm = _pair(_spec(3, "softplus"), kind)
+    q, v, a = _states(2, 5, 3, seed=14)
+    rec = wm.recorded(what, n_states=5)
+    for buf, val in zip((rec.x, rec.v, rec.a), (q, v, a), strict=True):
+        wp.copy(buf, _W(val))
+    got = _T(rec.run())
+    if what == "inverse":
+        want = _T(wm.inverse(_W(q), _W(v), _W(a)))
+    else:
+        out = wm.forward(_W(q), _W(v), _W(a))
+        want = _T(out if kind == "lagrangian" else out[1])
+    assert torch.equal(got, want)
+    wp.copy(rec.x, _W(q + 0.1))  # a second run sees the new inputs
+    assert not torch.equal(_T(rec.run()), want)

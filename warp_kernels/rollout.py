@@ -1,0 +1,225 @@
+"""Fixed-step rollouts of a ``StructuredModel`` (RK4, explicit and symplectic Euler) and their VJP.
+
+``rollout`` integrates T steps of ``dt`` seconds with zero-order-hold torque ``tau [S, B, T, n]``,
+each step split into ``substeps`` equal sub-steps, and writes the trajectory
+``(x [S, B, T+1, n], v [S, B, T+1, n])`` — (q, qd) for DeLaN, (q, p) for HNN. One launch per RK4
+stage (network layers, dynamics, axpy): no state is carried across an in-kernel loop.
+
+``rollout_vjp`` back-propagates adjoints of the whole trajectory to the initial state, the torques
+and (accumulated into ``model.grads``) every weight. It recomputes each step's stages from the
+stored trajectory (checkpointing at step boundaries) and runs the hand-written adjoint kernels in
+reverse: reverse mode over the forward-mode Jacobians of the network, i.e. exact second derivatives.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import warp as wp
+
+from warp_kernels.errors import KernelShapeError
+from warp_kernels.structured import StructuredModel, check_array
+
+METHODS = ("rk4", "euler", "symplectic_euler")
+
+
+@dataclass
+class _Stage:
+    x: wp.array
+    v: wp.array
+    kx: wp.array
+    kv: wp.array
+
+
+def _check(
+    model: StructuredModel, x0: wp.array, v0: wp.array, tau: wp.array, substeps: int, method: str
+) -> int:
+    if method not in METHODS:
+        raise KernelShapeError(f"method must be one of {METHODS}, got {method!r}")
+    if substeps < 1:
+        raise KernelShapeError(f"substeps must be >= 1, got {substeps}")
+    b = model.check_state("x0", x0)
+    model.check_state("v0", v0, b)
+    if not isinstance(tau, wp.array) or tau.ndim != 4:
+        raise KernelShapeError(f"tau must be a wp.array [S, B, T, n], got {getattr(tau, 'shape', tau)}")
+    check_array("tau", tau, (model.n_seeds, b, tau.shape[2], model.n_dof), model.scalar)
+    if tau.shape[2] < 1:
+        raise KernelShapeError("tau must hold at least one step (T >= 1)")
+    return b
+
+
+class _Stepper:
+    """Scratch states for one (sub)step of a method; forward and adjoint of a single sub-step."""
+
+    def __init__(self, model: StructuredModel, b: int, method: str) -> None:
+        self.m, self.method = model, method
+        s, n = model.n_seeds, model.n_dof
+
+        def z() -> wp.array:
+            return wp.zeros((s, b, n), dtype=model.scalar, device=model.device)
+
+        self.z = z
+        self.dim = (s, b, n)
+        self.stages = [_Stage(z(), z(), z(), z()) for _ in range(4)]
+        self.adj_kx, self.adj_kv = [z() for _ in range(4)], [z() for _ in range(4)]
+        self.adj_sx, self.adj_sv = z(), z()
+
+    def _axpy(self, x: wp.array, k: wp.array, h: float, out: wp.array) -> None:
+        wp.launch(self.m._k("axpy_kernel"), dim=self.dim, inputs=[x, k, h, out], device=self.m.device)
+
+    def _acc(self, x: wp.array, h: float, y: wp.array) -> None:
+        wp.launch(self.m._k("accumulate_kernel"), dim=self.dim, inputs=[x, h, y], device=self.m.device)
+
+    def step(self, x: wp.array, v: wp.array, u: wp.array, h: float, x_out: wp.array, v_out: wp.array) -> None:
+        """One sub-step from (x, v) with torque u; stage states are kept for ``step_vjp``."""
+        m, st = self.m, self.stages
+        if self.method == "rk4":
+            wp.copy(st[0].x, x)
+            wp.copy(st[0].v, v)
+            for i, c in enumerate((0.5 * h, 0.5 * h, h)):
+                m.deriv(st[i].x, st[i].v, u, st[i].kx, st[i].kv, slot=i)
+                self._axpy(x, st[i].kx, c, st[i + 1].x)
+                self._axpy(v, st[i].kv, c, st[i + 1].v)
+            m.deriv(st[3].x, st[3].v, u, st[3].kx, st[3].kv, slot=3)
+            kern = m._k("rk4_combine_kernel")
+            wp.launch(kern, dim=self.dim, inputs=[x, st[0].kx, st[1].kx, st[2].kx, st[3].kx, h, x_out])
+            wp.launch(kern, dim=self.dim, inputs=[v, st[0].kv, st[1].kv, st[2].kv, st[3].kv, h, v_out])
+        elif self.method == "euler":
+            wp.copy(st[0].x, x)
+            wp.copy(st[0].v, v)
+            m.deriv(x, v, u, st[0].kx, st[0].kv)
+            self._axpy(x, st[0].kx, h, x_out)
+            self._axpy(v, st[0].kv, h, v_out)
+        else:  # symplectic Euler: v first, then x with the new v
+            wp.copy(st[0].x, x)
+            wp.copy(st[0].v, v)
+            m.deriv(x, v, u, st[0].kx, st[0].kv)
+            self._axpy(v, st[0].kv, h, st[1].v)
+            wp.copy(st[1].x, x)
+            m.deriv(x, st[1].v, u, st[1].kx, st[1].kv, slot=1)
+            self._axpy(x, st[1].kx, h, x_out)
+            wp.copy(v_out, st[1].v)
+
+    def step_vjp(self, u: wp.array, h: float, adj_x: wp.array, adj_v: wp.array, adj_u: wp.array) -> None:
+        """Adjoint of the last ``step``: (adj_x, adj_v) hold the adjoint of its output on entry and
+        of its input on exit (updated in place); adj_u += the torque adjoint; grads accumulate.
+        Stage i's network pass is reused from workspace slot i (left there by ``step``)."""
+        m, st = self.m, self.stages
+        if self.method == "rk4":
+            for i, c in enumerate((h / 6.0, h / 3.0, h / 3.0, h / 6.0)):
+                self.adj_kx[i].zero_()
+                self.adj_kv[i].zero_()
+                self._acc(adj_x, c, self.adj_kx[i])
+                self._acc(adj_v, c, self.adj_kv[i])
+            for i in (3, 2, 1, 0):
+                if i == 0:
+                    sx, sv = adj_x, adj_v  # stage 0 is the input itself
+                else:
+                    sx, sv = self.adj_sx, self.adj_sv
+                    sx.zero_()
+                    sv.zero_()
+                m.deriv_vjp(
+                    st[i].x, st[i].v, u, st[i].kv, self.adj_kx[i], self.adj_kv[i], sx, sv, adj_u, i, True
+                )
+                if i > 0:
+                    c = h if i == 3 else 0.5 * h
+                    self._acc(sx, 1.0, adj_x)
+                    self._acc(sv, 1.0, adj_v)
+                    self._acc(sx, c, self.adj_kx[i - 1])
+                    self._acc(sv, c, self.adj_kv[i - 1])
+        elif self.method == "euler":
+            self.adj_kx[0].zero_()
+            self.adj_kv[0].zero_()
+            self._acc(adj_x, h, self.adj_kx[0])
+            self._acc(adj_v, h, self.adj_kv[0])
+            m.deriv_vjp(
+                st[0].x, st[0].v, u, st[0].kv, self.adj_kx[0], self.adj_kv[0], adj_x, adj_v, adj_u, 0, True
+            )
+        else:
+            # x' = x + h fx(x, v1), v1 = v + h fv(x, v): adjoint of v1 first.
+            adj_v1 = self.adj_sv
+            wp.copy(adj_v1, adj_v)
+            self.adj_kx[1].zero_()
+            self._acc(adj_x, h, self.adj_kx[1])
+            m.deriv_vjp(st[1].x, st[1].v, u, st[1].kv, self.adj_kx[1], None, adj_x, adj_v1, adj_u, 1, True)
+            self.adj_kv[0].zero_()
+            self._acc(adj_v1, h, self.adj_kv[0])
+            wp.copy(adj_v, adj_v1)
+            m.deriv_vjp(st[0].x, st[0].v, u, st[0].kv, None, self.adj_kv[0], adj_x, adj_v, adj_u, 0, True)
+
+
+def rollout(
+    model: StructuredModel,
+    x0: wp.array,
+    v0: wp.array,
+    tau: wp.array,
+    dt: float,
+    substeps: int = 1,
+    method: str = "rk4",
+) -> tuple[wp.array, wp.array]:
+    """Integrate T = tau.shape[2] steps; returns (x, v), each [S, B, T+1, n] (index 0 = x0, v0)."""
+    b = _check(model, x0, v0, tau, substeps, method)
+    s, t_steps, n = model.n_seeds, tau.shape[2], model.n_dof
+    xs = wp.zeros((s, b, t_steps + 1, n), dtype=model.scalar, device=model.device)
+    vs = wp.zeros((s, b, t_steps + 1, n), dtype=model.scalar, device=model.device)
+    wp.copy(xs[:, :, 0], x0)
+    wp.copy(vs[:, :, 0], v0)
+    stepper = _Stepper(model, b, method)
+    h = dt / substeps
+    xa, va, xb, vb = stepper.z(), stepper.z(), stepper.z(), stepper.z()
+    for t in range(t_steps):
+        u = tau[:, :, t]
+        wp.copy(xa, xs[:, :, t])
+        wp.copy(va, vs[:, :, t])
+        for _ in range(substeps):
+            stepper.step(xa, va, u, h, xb, vb)
+            xa, xb, va, vb = xb, xa, vb, va
+        wp.copy(xs[:, :, t + 1], xa)
+        wp.copy(vs[:, :, t + 1], va)
+    return xs, vs
+
+
+def rollout_vjp(
+    model: StructuredModel,
+    tau: wp.array,
+    dt: float,
+    xs: wp.array,
+    vs: wp.array,
+    adj_xs: wp.array,
+    adj_vs: wp.array,
+    substeps: int = 1,
+    method: str = "rk4",
+) -> tuple[wp.array, wp.array, wp.array]:
+    """VJP of ``rollout`` for trajectory adjoints adj_xs, adj_vs [S, B, T+1, n].
+
+    Returns (adj_x0, adj_v0 [S, B, n], adj_tau [S, B, T, n]); weight gradients accumulate into
+    ``model.grads``. xs, vs are the trajectory ``rollout`` returned for the same inputs."""
+    if not isinstance(xs, wp.array) or xs.ndim != 4:
+        raise KernelShapeError(f"xs must be a wp.array [S, B, T+1, n], got {getattr(xs, 'shape', xs)}")
+    b = _check(model, xs[:, :, 0], vs[:, :, 0], tau, substeps, method)
+    s, t_steps, n = model.n_seeds, tau.shape[2], model.n_dof
+    for name, arr in (("xs", xs), ("vs", vs), ("adj_xs", adj_xs), ("adj_vs", adj_vs)):
+        check_array(name, arr, (s, b, t_steps + 1, n), model.scalar)
+    stepper = _Stepper(model, b, method)
+    h = dt / substeps
+    adj_x, adj_v = stepper.z(), stepper.z()
+    adj_tau = wp.zeros((s, b, t_steps, n), dtype=model.scalar, device=model.device)
+    sub_x = [stepper.z() for _ in range(substeps + 1)]
+    sub_v = [stepper.z() for _ in range(substeps + 1)]
+    tmp_x, tmp_v = stepper.z(), stepper.z()
+    wp.copy(adj_x, adj_xs[:, :, t_steps])
+    wp.copy(adj_v, adj_vs[:, :, t_steps])
+    for t in range(t_steps - 1, -1, -1):
+        u = tau[:, :, t]
+        adj_u = stepper.z()
+        wp.copy(sub_x[0], xs[:, :, t])
+        wp.copy(sub_v[0], vs[:, :, t])
+        for j in range(substeps - 1):
+            stepper.step(sub_x[j], sub_v[j], u, h, sub_x[j + 1], sub_v[j + 1])
+        for j in range(substeps - 1, -1, -1):
+            stepper.step(sub_x[j], sub_v[j], u, h, tmp_x, tmp_v)  # refresh the stage states
+            stepper.step_vjp(u, h, adj_x, adj_v, adj_u)
+        wp.copy(adj_tau[:, :, t], adj_u)
+        stepper._acc(adj_xs[:, :, t], 1.0, adj_x)
+        stepper._acc(adj_vs[:, :, t], 1.0, adj_v)
+    return adj_x, adj_v, adj_tau

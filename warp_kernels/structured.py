@@ -1,0 +1,520 @@
+"""Thin launchers: the structured Lagrangian (DeLaN) and Hamiltonian (HNN) models on Warp arrays.
+
+A model holds its stacked parameters as ``wp.array``s in ``spec.param_names`` order (weights
+``[S, out, in]``, biases ``[S, out]``, see ``learners.reference`` for the layout) and, optionally,
+gradient arrays of the same shapes that the ``*_vjp`` methods *accumulate* into. States are
+``wp.array``s ``[S, B, n]`` (float32 or float64, the parameters' dtype, on the parameters' device).
+Each evaluation runs one launch per layer for all S x B states; ``*_vjp`` recompute the network at
+the given point and run the hand-written adjoint kernels (no ``wp.Tape``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import warp as wp
+
+from warp_kernels import kernels as K
+from warp_kernels.errors import KernelShapeError
+from warp_kernels.spec import MLPSpec, head_size, net_names, param_shapes
+
+KINDS = ("lagrangian", "hamiltonian")
+_ACT_CODE = {"softplus": K.ACT_SOFTPLUS, "tanh": K.ACT_TANH}
+_SCALARS = {np.dtype(np.float32): wp.float32, np.dtype(np.float64): wp.float64}
+
+
+def check_array(name: str, arr: Any, shape: tuple[int, ...], scalar: Any) -> None:
+    """Raise KernelShapeError unless ``arr`` is a wp.array of this shape and scalar type."""
+    if not isinstance(arr, wp.array):
+        raise KernelShapeError(f"{name} must be a wp.array, got {type(arr).__name__}")
+    if tuple(arr.shape) != tuple(shape):
+        raise KernelShapeError(f"{name} must have shape {tuple(shape)}, got {tuple(arr.shape)}")
+    if arr.dtype != scalar:
+        raise KernelShapeError(f"{name} must have dtype {scalar.__name__}, got {arr.dtype.__name__}")
+
+
+@dataclass
+class _NetBuffers:
+    """One network's buffers. Per layer, in lane blocks (values [S, NB, rows], tangents
+    [S, NB, n, rows] of LANES-vectors): pre-activation z, jz; output h, jh; and their adjoints.
+    The head output and its adjoint also per state: head [S, B, rows], jhead [S, B, n, rows]."""
+
+    z: list[wp.array]
+    jz: list[wp.array]
+    h: list[wp.array]
+    jh: list[wp.array]
+    adj_z: list[wp.array]
+    adj_jz: list[wp.array]
+    adj_h: list[wp.array]
+    adj_jh: list[wp.array]
+    head: wp.array
+    jhead: wp.array
+    adj_head: wp.array
+    adj_jhead: wp.array
+
+
+@dataclass
+class Workspace:
+    """Scratch arrays for S x B states (network activations, tangents, adjoints, top-level)."""
+
+    n_blocks: int
+    x: wp.array
+    jx: wp.array
+    adj_x: wp.array
+    adj_jx: wp.array
+    nets: dict[str, _NetBuffers]
+    ld: wp.array
+    ch: wp.array
+    vec: wp.array
+    zeros: wp.array
+    adj_q: wp.array
+    adj_v: wp.array
+    adj_tau: wp.array
+    tmp: list[wp.array] = field(default_factory=list)
+
+
+@dataclass
+class RecordedCall:
+    """Recorded launches over fixed buffers (see ``StructuredModel.recorded``).
+
+    For the Hamiltonian "forward", ``out`` is pdot and ``other`` qdot."""
+
+    x: wp.array
+    v: wp.array
+    a: wp.array
+    out: wp.array
+    other: wp.array
+    cmds: list[tuple[Any, list[Any]]]
+
+    def run(self) -> wp.array:
+        for cmd, _ in self.cmds:
+            cmd.launch()
+        return self.out
+
+
+class StructuredModel:
+    """Structured DeLaN (``kind="lagrangian"``) or HNN (``kind="hamiltonian"``) on Warp arrays.
+
+    params: {name: wp.array [S, ...]} for every name of ``param_names(spec)`` (same dtype/device).
+    grads: optional {name: wp.array} of the same shapes; the VJP methods accumulate into them
+    (allocated as zeros when omitted; ``zero_grads()`` resets them).
+    """
+
+    def __init__(
+        self,
+        spec: MLPSpec,
+        params: Mapping[str, wp.array],
+        kind: str = "lagrangian",
+        grads: Mapping[str, wp.array] | None = None,
+    ) -> None:
+        if kind not in KINDS:
+            raise KernelShapeError(f"kind must be one of {KINDS}, got {kind!r}")
+        self.spec, self.kind = spec, kind
+        shapes = param_shapes(spec)
+        missing = [k for k in shapes if k not in params]
+        if missing:
+            raise KernelShapeError(f"params lacks {missing}")
+        first = params[next(iter(shapes))]
+        if not isinstance(first, wp.array) or first.ndim != 3:
+            raise KernelShapeError("params must be wp.arrays with a leading seed axis S")
+        if first.dtype not in (wp.float32, wp.float64):
+            raise KernelShapeError(f"params must be float32 or float64, got {first.dtype.__name__}")
+        self.scalar = first.dtype
+        self.n_seeds = first.shape[0]
+        self.device = first.device
+        for name, shape in shapes.items():
+            check_array(f"params[{name!r}]", params[name], (self.n_seeds, *shape), self.scalar)
+        self.params = dict(params)
+        if grads is None:
+            grads = {k: wp.zeros_like(v) for k, v in self.params.items()}
+        for name in shapes:
+            check_array(f"grads[{name!r}]", grads[name], tuple(self.params[name].shape), self.scalar)
+        self.grads = dict(grads)
+        self.n_dof = spec.n_dof
+        self._sincos = wp.array(np.asarray(spec.sincos, dtype=np.int32), dtype=wp.int32, device=self.device)
+        self._hyper = wp.array(np.array([spec.alpha, spec.eps]), dtype=self.scalar, device=self.device)
+        self._act = _ACT_CODE[spec.activation]
+        self._vec = K.lane_vector(self.scalar)
+        ones = np.ones((1, K.LANES), dtype=np.float32 if self.scalar == wp.float32 else np.float64)
+        self._ones = wp.array(ones, dtype=self._vec, device=self.device)
+        self._ws: dict[tuple[int, int], Workspace] = {}
+        self._recording: list[tuple[Any, list[Any]]] | None = None
+
+    # ------------------------------------------------------------------ plumbing
+    def _k(self, name: str) -> wp.Kernel:
+        return K.kernel_for(name, self.scalar)
+
+    def _launch(self, name: str, dim: Sequence[int], args: list[Any]) -> None:
+        if self._recording is not None:
+            cmd = wp.launch(self._k(name), dim=tuple(dim), inputs=args, device=self.device, record_cmd=True)
+            self._recording.append((cmd, args))
+            return
+        wp.launch(self._k(name), dim=tuple(dim), inputs=args, device=self.device)
+
+    def recorded(self, what: str, n_states: int = 1) -> RecordedCall:
+        """Pre-record ``forward`` or ``inverse`` on fixed buffers for low-latency repeated calls.
+
+        Returns a RecordedCall: write the inputs into ``.x, .v, .a`` ([S, n_states, n]; a is tau
+        for "forward", qdd / pdot for "inverse"), call ``.run()``, read ``.out`` (qdd, pdot or tau).
+        Each launch is replayed without Python argument packing (about 3 us instead of 17 us)."""
+        if what not in ("forward", "inverse"):
+            raise KernelShapeError(f"what must be 'forward' or 'inverse', got {what!r}")
+        shape = (self.n_seeds, n_states, self.n_dof)
+        x, v, a, out, other = (wp.zeros(shape, dtype=self.scalar, device=self.device) for _ in range(5))
+        self._recording = []
+        try:
+            if what == "inverse":
+                self.inverse(x, v, a, out)
+            elif self.kind == "lagrangian":
+                self.deriv(x, v, a, other, out)
+            else:
+                self.deriv(x, v, a, other, out)
+            cmds = self._recording
+        finally:
+            self._recording = None
+        return RecordedCall(x, v, a, out, other, cmds)
+
+    def zero_grads(self) -> None:
+        for g in self.grads.values():
+            g.zero_()
+
+    def workspace(self, n_states: int, slot: int = 0) -> Workspace:
+        """The (cached) scratch arrays for B = n_states; ``slot`` selects one of several sets (the
+        rollout keeps one per RK4 stage so the adjoint can reuse the stage's network pass)."""
+        if (n_states, slot) not in self._ws:
+            s, b, n, sp = self.n_seeds, n_states, self.n_dof, self.spec
+            nb = (b + K.LANES - 1) // K.LANES
+
+            def z(*shape: int) -> wp.array:
+                return wp.zeros(shape, dtype=self.scalar, device=self.device)
+
+            def zb(*shape: int) -> wp.array:
+                return wp.zeros(shape, dtype=self._vec, device=self.device)
+
+            nets = {}
+            for net in net_names(sp):
+                rows = [sp.width] * sp.depth + [head_size(sp, net)]
+                layers = [[zb(s, nb, r) if i % 2 == 0 else zb(s, nb, n, r) for r in rows] for i in range(8)]
+                hs = head_size(sp, net)
+                nets[net] = _NetBuffers(*layers, z(s, b, hs), z(s, b, n, hs), z(s, b, hs), z(s, b, n, hs))
+            self._ws[(n_states, slot)] = Workspace(
+                n_blocks=nb,
+                x=zb(s, nb, sp.n_in),
+                jx=zb(s, nb, n, sp.n_in),
+                adj_x=zb(s, nb, sp.n_in),
+                adj_jx=zb(s, nb, n, sp.n_in),
+                nets=nets,
+                ld=z(s, b, n, n),
+                ch=z(s, b, n, n),
+                vec=z(s, b, K.VEC_WS_ROWS, n),
+                zeros=z(s, b, n),
+                adj_q=z(s, b, n),
+                adj_v=z(s, b, n),
+                adj_tau=z(s, b, n),
+            )
+        return self._ws[(n_states, slot)]
+
+    def check_state(self, name: str, arr: Any, n_states: int | None = None) -> int:
+        """Validate a state array [S, B, n]; returns B."""
+        if not isinstance(arr, wp.array) or arr.ndim != 3:
+            raise KernelShapeError(f"{name} must be a wp.array [S, B, n], got {getattr(arr, 'shape', arr)}")
+        b = arr.shape[1] if n_states is None else n_states
+        check_array(name, arr, (self.n_seeds, b, self.n_dof), self.scalar)
+        if arr.device != self.device:
+            raise KernelShapeError(f"{name} is on {arr.device}, the model on {self.device}")
+        return b
+
+    def _heads(self, ws: Workspace) -> tuple[wp.array, wp.array, wp.array, wp.array, int]:
+        """(lz, ljz, vz, vjz, v_row) views of the head outputs in the workspace."""
+        if self.spec.shared_trunk:
+            t = ws.nets["trunk"]
+            return t.head, t.jhead, t.head, t.jhead, self.spec.n_chol
+        ln, vn = ws.nets["lnet"], ws.nets["vnet"]
+        return ln.head, ln.jhead, vn.head, vn.jhead, 0
+
+    def _adj_heads(self, ws: Workspace) -> tuple[wp.array, wp.array, wp.array]:
+        """(adj_lz, adj_ljz, adj_vjz) for the head outputs."""
+        if self.spec.shared_trunk:
+            t = ws.nets["trunk"]
+            return t.adj_head, t.adj_jhead, t.adj_jhead
+        return ws.nets["lnet"].adj_head, ws.nets["lnet"].adj_jhead, ws.nets["vnet"].adj_jhead
+
+    def _layer_io(self, net: str, ws: Workspace, k: int) -> tuple[wp.array, wp.array, int]:
+        """(input h, input jh, this layer's activation) of layer k (k = depth is the head)."""
+        act = K.ACT_IDENTITY if k == self.spec.depth else self._act
+        if k == 0:
+            return ws.x, ws.jx, act
+        buf = ws.nets[net]
+        return buf.h[k - 1], buf.jh[k - 1], act
+
+    def _layer_params(self, net: str, k: int) -> tuple[str, str]:
+        tag = "h" if k == self.spec.depth else str(k)
+        return f"{net}_w{tag}", f"{net}_b{tag}"
+
+    def eval_network(self, q: wp.array, slot: int = 0) -> Workspace:
+        """Run features and every layer at q [S, B, n]; the head outputs land in the workspace."""
+        b = self.check_state("q", q)
+        ws = self.workspace(b, slot)
+        s, nb = self.n_seeds, ws.n_blocks
+        self._launch("features_blk_fwd_kernel", (s, nb), [q, self._sincos, self._ones, ws.x, ws.jx])
+        for net in net_names(self.spec):
+            buf = ws.nets[net]
+            for k in range(self.spec.depth + 1):
+                h, jh, act = self._layer_io(net, ws, k)
+                wname, bname = self._layer_params(net, k)
+                args = [self.params[wname], self.params[bname], self._ones, h, jh, act]
+                args += [buf.z[k], buf.jz[k], buf.h[k], buf.jh[k]]
+                groups = (buf.z[k].shape[2] + K.ROWS_PER_THREAD - 1) // K.ROWS_PER_THREAD
+                self._launch("dense_blk_fwd_kernel", (s, nb, groups), args)
+            self._launch("unpack_blk_kernel", (s, b), [buf.h[-1], buf.jh[-1], buf.head, buf.jhead])
+        return ws
+
+    def _zero_adjoints(self, ws: Workspace) -> None:
+        ws.adj_x.zero_()
+        ws.adj_jx.zero_()
+        for buf in ws.nets.values():
+            for a in [*buf.adj_h, *buf.adj_jh, buf.adj_head, buf.adj_jhead]:
+                a.zero_()
+
+    def _network_vjp(self, q: wp.array, ws: Workspace, adj_q: wp.array) -> None:
+        """Back-propagate the head adjoints in ws through the layers; adj_q += d/dq, grads += d/dW."""
+        s, nb = self.n_seeds, ws.n_blocks
+        for net in net_names(self.spec):
+            buf = ws.nets[net]
+            rows = buf.head.shape[2]
+            args = [buf.adj_head, buf.adj_jhead, self._ones, buf.adj_z[-1], buf.adj_jz[-1]]
+            self._launch("pack_blk_kernel", (s, nb, rows), args)  # identity head: adj_z = adj_h
+            for k in range(self.spec.depth, -1, -1):
+                h, jh, act = self._layer_io(net, ws, k)
+                adj_h, adj_jh = (ws.adj_x, ws.adj_jx) if k == 0 else (buf.adj_h[k - 1], buf.adj_jh[k - 1])
+                wname, bname = self._layer_params(net, k)
+                w = self.params[wname]
+                adj_z, adj_jz = buf.adj_z[k], buf.adj_jz[k]
+                if k < self.spec.depth:
+                    args = [buf.z[k], buf.jz[k], act, buf.adj_h[k], buf.adj_jh[k], adj_z, adj_jz]
+                    self._launch("act_blk_bwd_kernel", (s, nb, w.shape[1]), args)
+                args = [h, jh, self._ones, adj_z, adj_jz, self.grads[wname], self.grads[bname]]
+                self._launch("dense_blk_bwd_weights_kernel", (s, w.shape[1], w.shape[2]), args)
+                groups = (w.shape[2] + K.ROWS_PER_THREAD - 1) // K.ROWS_PER_THREAD
+                args = [w, adj_z, adj_jz, adj_h, adj_jh]
+                self._launch("dense_blk_bwd_input_kernel", (s, nb, groups), args)
+        self._launch("features_blk_bwd_kernel", (s, nb), [q, self._sincos, ws.adj_x, ws.adj_jx, adj_q])
+
+    def _out(self, arr: wp.array | None, *shape: int) -> wp.array:
+        if arr is None:
+            return wp.zeros(shape, dtype=self.scalar, device=self.device)
+        check_array("out", arr, shape, self.scalar)
+        return arr
+
+    # ------------------------------------------------------------------ quantities
+    def matrix_and_energy(self, q: wp.array, v: wp.array) -> tuple[wp.array, wp.array, wp.array]:
+        """(M = L L^T + eps I [S,B,n,n], T = 1/2 v^T M v [S,B], V [S,B]).
+
+        M is H (Lagrangian, v = qd) or H^-1 (Hamiltonian, v = p)."""
+        b = self.check_state("q", q)
+        self.check_state("v", v, b)
+        ws = self.eval_network(q)
+        lz, _, vz, _, v_row = self._heads(ws)
+        s, n = self.n_seeds, self.n_dof
+        m = wp.zeros((s, b, n, n), dtype=self.scalar, device=self.device)
+        t = wp.zeros((s, b), dtype=self.scalar, device=self.device)
+        pot = wp.zeros((s, b), dtype=self.scalar, device=self.device)
+        self._launch("pd_matrix_energy_kernel", (s, b), [lz, vz, v_row, self._hyper, v, m, t, pot])
+        return m, t, pot
+
+    def energy(self, q: wp.array, v: wp.array) -> tuple[wp.array, wp.array]:
+        """(kinetic T [S, B], potential V [S, B]) in J; v is qd (Lagrangian) or p (Hamiltonian)."""
+        _, t, pot = self.matrix_and_energy(q, v)
+        return t, pot
+
+    def mass_matrix(self, q: wp.array) -> wp.array:
+        """H(q) [S, B, n, n] (for the Hamiltonian model the inverse of its predicted H^-1)."""
+        m, _, _ = self.matrix_and_energy(q, q)
+        if self.kind == "lagrangian":
+            return m
+        return wp.array(np.linalg.inv(m.numpy()), dtype=self.scalar, device=self.device)
+
+    def decomposition(
+        self, q: wp.array, qd: wp.array, qdd: wp.array
+    ) -> tuple[wp.array, wp.array, wp.array, wp.array]:
+        """Lagrangian (H qdd, c, g, tau = their sum), each [S, B, n]."""
+        self._need("lagrangian", "decomposition")
+        b = self.check_state("q", q)
+        self.check_state("qd", qd, b)
+        self.check_state("qdd", qdd, b)
+        ws = self.eval_network(q)
+        lz, ljz, _, vjz, v_row = self._heads(ws)
+        outs = [self._out(None, self.n_seeds, b, self.n_dof) for _ in range(4)]
+        self._launch(
+            "lag_decomposition_kernel",
+            (self.n_seeds, b),
+            [lz, ljz, vjz, v_row, self._hyper, qd, qdd, ws.ld, ws.vec, *outs],
+        )
+        return outs[0], outs[1], outs[2], outs[3]
+
+    def _need(self, kind: str, what: str) -> None:
+        if self.kind != kind:
+            raise KernelShapeError(f"{what} is defined for the {kind} model, this one is {self.kind}")
+
+    def inverse(self, q: wp.array, v: wp.array, a: wp.array, tau_out: wp.array | None = None) -> wp.array:
+        """Inverse model tau [S, B, n]: (q, qd, qdd) for the Lagrangian, (q, p, pdot) Hamiltonian."""
+        b = self.check_state("q", q)
+        self.check_state("v", v, b)
+        self.check_state("a", a, b)
+        tau_out = self._out(tau_out, self.n_seeds, b, self.n_dof)
+        ws = self.eval_network(q)
+        lz, ljz, _, vjz, v_row = self._heads(ws)
+        s = self.n_seeds
+        if self.kind == "lagrangian":
+            tmp = [self._out(None, s, b, self.n_dof) for _ in range(3)]
+            args = [lz, ljz, vjz, v_row, self._hyper, v, a, ws.ld, ws.vec, *tmp, tau_out]
+            self._launch("lag_decomposition_kernel", (s, b), args)
+        else:  # tau = pdot - pdot_free(tau = 0)
+            qdot = self._out(None, s, b, self.n_dof)
+            pfree = self._out(None, s, b, self.n_dof)
+            args = [lz, ljz, vjz, v_row, self._hyper, v, ws.zeros, ws.vec, qdot, pfree]
+            self._launch("ham_forward_kernel", (s, b), args)
+            self._launch("axpy_kernel", (s, b, self.n_dof), [a, pfree, -1.0, tau_out])
+        return tau_out
+
+    def deriv(
+        self, x: wp.array, v: wp.array, tau: wp.array, dx_out: wp.array, dv_out: wp.array, slot: int = 0
+    ) -> None:
+        """State derivative: (qd, qdd) for the Lagrangian, (qdot, pdot) for the Hamiltonian.
+
+        The network pass stays in workspace ``slot`` for a following ``deriv_vjp(reuse=True)``."""
+        b = self.check_state("x", x)
+        self.check_state("v", v, b)
+        self.check_state("tau", tau, b)
+        ws = self.eval_network(x, slot)
+        lz, ljz, _, vjz, v_row = self._heads(ws)
+        s = self.n_seeds
+        if self.kind == "lagrangian":
+            wp.copy(dx_out, v)
+            args = [lz, ljz, vjz, v_row, self._hyper, v, tau, ws.ld, ws.ch, ws.vec, dv_out]
+            self._launch("lag_forward_kernel", (s, b), args)
+        else:
+            args = [lz, ljz, vjz, v_row, self._hyper, v, tau, ws.vec, dx_out, dv_out]
+            self._launch("ham_forward_kernel", (s, b), args)
+
+    def forward(self, x: wp.array, v: wp.array, tau: wp.array) -> wp.array | tuple[wp.array, wp.array]:
+        """Lagrangian: qdd [S, B, n]. Hamiltonian: (qdot, pdot)."""
+        b = self.check_state("x", x)
+        dx = self._out(None, self.n_seeds, b, self.n_dof)
+        dv = self._out(None, self.n_seeds, b, self.n_dof)
+        self.deriv(x, v, tau, dx, dv)
+        return dv if self.kind == "lagrangian" else (dx, dv)
+
+    # ------------------------------------------------------------------ adjoints
+    def deriv_vjp(
+        self,
+        x: wp.array,
+        v: wp.array,
+        tau: wp.array,
+        dv: wp.array | None,
+        adj_dx: wp.array | None,
+        adj_dv: wp.array | None,
+        adj_x: wp.array,
+        adj_v: wp.array,
+        adj_tau: wp.array,
+        slot: int = 0,
+        reuse: bool = False,
+    ) -> None:
+        """Accumulate the VJP of ``deriv`` into adj_x, adj_v, adj_tau and the parameter grads.
+
+        dv is the Lagrangian qdd = deriv(x, v, tau)[1] (needed by its adjoint; None recomputes it).
+        adj_dx / adj_dv may be None (zero). reuse=True skips the network pass, taking the one the
+        last ``deriv(x, ..., slot=slot)`` left in that workspace (the caller guarantees it is x)."""
+        b = self.check_state("x", x)
+        s, n = self.n_seeds, self.n_dof
+        if self.kind == "lagrangian":
+            if adj_dx is not None:
+                self._launch("accumulate_kernel", (s, b, n), [adj_dx, 1.0, adj_v])
+            if adj_dv is None:
+                return
+            if dv is None:
+                dv = self.forward(x, v, tau)
+                reuse = False
+            ws = self.workspace(x.shape[1], slot) if reuse else self.eval_network(x, slot)
+            self._zero_adjoints(ws)
+            lz, ljz, _, _, v_row = self._heads(ws)
+            adj_lz, adj_ljz, adj_vjz = self._adj_heads(ws)
+            args = [lz, ljz, v_row, self._hyper, v, dv, adj_dv, ws.ld, ws.ch, ws.vec]
+            args += [adj_lz, adj_ljz, adj_vjz, adj_v, adj_tau]
+            self._launch("lag_forward_bwd_kernel", (s, b), args)
+        else:
+            ws = self.workspace(x.shape[1], slot) if reuse else self.eval_network(x, slot)
+            self._zero_adjoints(ws)
+            lz, ljz, _, _, v_row = self._heads(ws)
+            adj_lz, adj_ljz, adj_vjz = self._adj_heads(ws)
+            a_dx = ws.zeros if adj_dx is None else adj_dx
+            a_dv = ws.zeros if adj_dv is None else adj_dv
+            args = [
+                lz,
+                ljz,
+                v_row,
+                self._hyper,
+                v,
+                a_dx,
+                a_dv,
+                ws.vec,
+                adj_lz,
+                adj_ljz,
+                adj_vjz,
+                adj_v,
+                adj_tau,
+            ]
+            self._launch("ham_forward_bwd_kernel", (s, b), args)
+        self._network_vjp(x, ws, adj_x)
+
+    def inverse_vjp(
+        self,
+        q: wp.array,
+        v: wp.array,
+        a: wp.array,
+        adj_tau: wp.array,
+        adj_q: wp.array,
+        adj_v: wp.array,
+        adj_a: wp.array,
+    ) -> None:
+        """Accumulate the VJP of ``inverse(q, v, a)`` for adj_tau into adj_q, adj_v, adj_a, grads."""
+        b = self.check_state("q", q)
+        for name, arr in (("v", v), ("a", a), ("adj_tau", adj_tau), ("adj_q", adj_q), ("adj_v", adj_v)):
+            self.check_state(name, arr, b)
+        self.check_state("adj_a", adj_a, b)
+        s, n = self.n_seeds, self.n_dof
+        ws = self.eval_network(q)
+        self._zero_adjoints(ws)
+        lz, ljz, _, _, v_row = self._heads(ws)
+        adj_lz, adj_ljz, adj_vjz = self._adj_heads(ws)
+        if self.kind == "lagrangian":
+            args = [lz, ljz, v_row, self._hyper, v, a, adj_tau, ws.ld, ws.vec]
+            args += [adj_lz, adj_ljz, adj_vjz, adj_v, adj_a]
+            self._launch("lag_inverse_bwd_kernel", (s, b), args)
+        else:  # tau = pdot - pdot_free: adj_pdot += adj_tau; pdot_free gets -adj_tau
+            self._launch("accumulate_kernel", (s, b, n), [adj_tau, 1.0, adj_a])
+            neg = ws.adj_tau
+            neg.zero_()
+            self._launch("accumulate_kernel", (s, b, n), [adj_tau, -1.0, neg])
+            junk = ws.adj_q
+            junk.zero_()
+            args = [
+                lz,
+                ljz,
+                v_row,
+                self._hyper,
+                v,
+                ws.zeros,
+                neg,
+                ws.vec,
+                adj_lz,
+                adj_ljz,
+                adj_vjz,
+                adj_v,
+                junk,
+            ]
+            self._launch("ham_forward_bwd_kernel", (s, b), args)
+        self._network_vjp(q, ws, adj_q)
