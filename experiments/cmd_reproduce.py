@@ -1,0 +1,58 @@
+"""`delan reproduce model-prediction|energy-control|inverse-dynamics-control|all [--quick] --out DIR`."""
+
+from __future__ import annotations
+
+
+def register(sub) -> None:
+    rep = sub.add_parser("reproduce", help="reproduce an experiment of the paper")
+    rsub = rep.add_subparsers(dest="experiment", required=True)
+    mp = rsub.add_parser("model-prediction", help="2-link pendulum: character and uniform sets, all models")
+    mp.add_argument("--quick", action="store_true", help="small budgets (< 10 min on 2 cores)")
+    mp.add_argument("--out", required=True, help="run folder (metrics.json, report.md, PNG figures)")
+    mp.add_argument("--seeds", type=int, default=10)
+    mp.add_argument("--models", default=None, help="comma-separated subset of the models")
+    mp.add_argument("--datasets", default=None, help="comma-separated subset: character,uniform")
+    mp.add_argument("--no-progress", action="store_true")
+    mp.add_argument("--resume", action="store_true", help="reuse/continue the checkpoints in OUT")
+    mp.set_defaults(func=_model_prediction)
+
+    from experiments.cmd_reproduce_control import register_control
+
+    register_control(rsub)
+
+    everything = rsub.add_parser("all", help="every experiment of the paper into one report folder")
+    everything.add_argument("--quick", action="store_true", help="the quick presets of every experiment")
+    everything.add_argument("--out", default="runs/reproduce-quick", help="report folder")
+    everything.add_argument("--engine", choices=("local", "ray"), default="local")
+    everything.add_argument("--workers", type=int, default=2, help="Ray workers for a local instance")
+    everything.add_argument("--address", default=None, help="join a running Ray cluster")
+    everything.set_defaults(func=_all)
+
+
+def _model_prediction(args) -> int:
+    from experiments.model_prediction import DATASETS, MODELS, run
+    from learners.errors import ConfigError
+
+    models = tuple(args.models.split(",")) if args.models else MODELS
+    datasets = tuple(args.datasets.split(",")) if args.datasets else DATASETS
+    bad = [m for m in models if m not in MODELS] + [d for d in datasets if d not in DATASETS]
+    if bad:
+        raise ConfigError(f"unknown model/data set name(s): {', '.join(bad)}")
+    run(
+        args.out,
+        quick=args.quick,
+        seeds=args.seeds,
+        models=models,
+        datasets=datasets,
+        progress=not args.no_progress,
+        resume=args.resume,
+    )
+    return 0
+
+
+def _all(args) -> int:
+    from experiments.reproduce_all import run_all
+
+    run_all(args.out, quick=args.quick, engine=args.engine, workers=args.workers, address=args.address)
+    print(f"report: {args.out}/report.md")
+    return 0

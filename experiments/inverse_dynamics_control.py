@@ -1,0 +1,377 @@
+"""The paper's inverse-dynamics-control experiment (Sec. 5.4) on the emulated 4-DoF Barrett WAM.
+
+``run(out_dir, quick=...)``:
+
+1. **collect** ``collect_s`` seconds of cosine-trajectory tracking at velocity scale 1x through the
+   HIL emulator (torque actuator, motor-side encoders behind ~40:1 cable drives, joint stiction,
+   2 ms loop), with the PD + inverse-dynamics controller on the nominal model, recorded to MCAP;
+2. **pipeline**: zero-phase filter + finite differences (:func:`hil_emulator.pipeline.mcap_to_dataset`);
+3. **train / fit**: ``analytic`` (the nominal rigid-body model = the plant's ground truth, no fit),
+   ``sysid`` (least squares on the RNEA regressor with viscous + Coulomb friction, ridge toward the
+   nominal parameters), ``ffnn`` and ``delan`` (structured Lagrangian with friction), S seeds stacked;
+4. **track** the *test* reference (per-joint frequencies differ from the training one, as in the
+   paper) at velocity scales 1x..4x with each model; tracking MSE (rad²) per scale and model over
+   ``seeds`` seeds (hardware noise seed; learned models use trained seed k).
+
+Model violation (``violations``): ``"motor_encoder"`` -- the encoders sit on the motor side of a
+compliant cable drive, so the controller sees ``q_m = q + tau / K_cable`` (quasi-static cable
+stretch, :class:`MotorSideLink`; ``K_cable`` per joint in :data:`CABLE_STIFFNESS`). Data, training and
+tracking are redone under it; tracking MSE is reported on the motor side (what the robot measures)
+and on the joint side (what the task needs).
+
+The plant is :class:`experiments.control_models.WamFast` (the libbarrett DH / inertia constants of
+:mod:`sim.robots`, equal to the Newton model to float32 precision -- tested -- and ~4x faster at
+B = 1 than either Newton or batched numpy, which makes the emulator run faster than real time).
+
+Writes ``metrics.json``, ``report.md``, ``tracking_mse.png``.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from experiments.control_models import NumpyDelan, WamFast, tau_nmse, train_delan, train_ffnn
+from hil_emulator.controllers import CosineReference
+
+MODELS = ("analytic", "sysid", "ffnn", "delan")
+SCALES = (1.0, 2.0, 3.0, 4.0)
+VIOLATIONS = ("none", "motor_encoder")
+CABLE_STIFFNESS = (1500.0, 1500.0, 800.0, 500.0)  # N m / rad at the joint (chosen; cable-drive order)
+DEADLINE_POLICY = "log"  # late results are applied and counted (outcomes independent of machine load)
+SKIP_S = 0.5  # s: tracking error counted after this (initial transient)
+
+
+def reference(kind: str, scale: float = 1.0) -> CosineReference:
+    """``kind`` "train" or "test": cosine per joint (+ a small chirp), time-scaled by ``scale``
+    (velocity x scale, acceleration x scale²). At 4x the nominal feed-forward stays below 70 % of the
+    torque limits and the velocity below 2.5 rad/s (safety limit 3 rad/s) over 6 s."""
+    f = {"train": (0.20, 0.25, 0.22, 0.28), "test": (0.18, 0.27, 0.24, 0.26)}[kind]
+    return CosineReference(
+        center=np.array([0.0, 0.2, 0.0, 1.4]),
+        amplitude=np.array([0.2, 0.15, 0.3, 0.3]),
+        freq_hz=np.asarray(f) * scale,
+        chirp_hz_per_s=np.full(4, 0.002) * scale * scale,
+    )
+
+
+class MotorSideLink:
+    """Wraps a :class:`hil_emulator.blocks.SensorLink`: the encoder sees ``q + tau / K`` with ``tau``
+    the torque currently held by the actuator (cable stretch under load, quasi-static)."""
+
+    def __init__(self, link, actuator, stiffness):
+        self.link, self.actuator = link, actuator
+        self.k_inv = 1.0 / np.asarray(stiffness, dtype=np.float64)
+
+    def push(self, tick, q, qd):
+        tau = np.zeros_like(q)
+        tau[list(self.actuator.joints)] = np.clip(
+            self.actuator.u_held, -self.actuator.u_max, self.actuator.u_max
+        )
+        return self.link.push(tick, q + tau * self.k_inv, qd)
+
+
+@dataclass
+class IdPreset:
+    name: str
+    collect_s: float = 60.0
+    eval_s: float = 6.0
+    seeds: int = 5
+    model_seeds: int = 5
+    epochs: dict = field(default_factory=lambda: {"ffnn": 400, "delan": 400})
+    width: int = 128
+    lr: float = 3e-3
+    batch_size: int = 512
+    train_stride: int = 2
+    scales: tuple = SCALES
+    violations: tuple = VIOLATIONS
+    latency_steps: int = 2000  # controller steps timed per model
+
+
+def full_preset(seeds: int = 5) -> IdPreset:
+    return IdPreset("full", seeds=seeds, model_seeds=seeds)
+
+
+def quick_preset(seeds: int = 2) -> IdPreset:
+    return IdPreset(
+        "quick",
+        collect_s=24.0,
+        eval_s=4.0,
+        seeds=seeds,
+        model_seeds=seeds,
+        epochs={"ffnn": 200, "delan": 200},
+        width=64,
+        lr=5e-3,
+        batch_size=256,
+        train_stride=4,
+    )
+
+
+def _hardware(system, seed: int, violation: str):
+    from hil_emulator.emulator import default_hardware
+
+    hw = default_hardware(system, seed=seed, noise=True)
+    # saturate commands at the torque limits instead of faulting (libbarrett's default), so that a
+    # model whose feed-forward exceeds them at high velocity scales yields a tracking error, not a stop
+    hw.safety.stop_on_command_limit = False
+    if violation == "motor_encoder":
+        hw.link = MotorSideLink(hw.link, hw.actuator, CABLE_STIFFNESS)
+    return hw
+
+
+def _controller(model, hw, ref):
+    from hil_emulator.blocks import Actuator
+    from hil_emulator.controllers import InverseDynamicsController
+
+    a = hw.actuator
+    return InverseDynamicsController(model, Actuator(a.kind, a.joints, a.n, u_max=a.u_max), ref)
+
+
+def collect(system, plant, preset: IdPreset, path: Path, violation: str, seed: int = 0) -> tuple[dict, dict]:
+    """One recording at 1x on the training reference; returns the pipeline's arrays and info."""
+    from hil_emulator.emulator import run_episode
+    from hil_emulator.mcap_io import McapLogWriter
+    from hil_emulator.pipeline import mcap_to_dataset
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    ref = reference("train")
+    hw = _hardware(system, seed, violation)
+    q0 = ref(0.0)[0]
+    meta = {
+        "run": {
+            "system": "wam4",
+            "controller": "id",
+            "model": "analytic",
+            "seed": str(seed),
+            "violation": violation,
+            "duration_s": str(preset.collect_s),
+        }
+    }
+    with McapLogWriter(path, metadata=meta) as w:
+        res = run_episode(
+            system,
+            _controller(plant, hw, ref),
+            hw,
+            preset.collect_s,
+            plant_model=plant,
+            writer=w,
+            q0=q0,
+            deadline_policy=DEADLINE_POLICY,
+        )
+    arrays, _ = mcap_to_dataset(path)
+    arrays = {k: np.ascontiguousarray(arrays[k]) for k in ("q", "qd", "qdd", "tau")}
+    return arrays, {"recorded_s": res.duration_s, "stop": res.stop_reason, "samples": len(arrays["q"])}
+
+
+def track(system, plant, model, scale: float, seed: int, preset: IdPreset, violation: str) -> dict:
+    """Track the test reference at ``scale``; MSE (rad², mean over joints) motor- and joint-side."""
+    from hil_emulator.emulator import run_episode
+
+    ref = reference("test", scale)
+    hw = _hardware(system, 1000 + seed, violation)
+    res = run_episode(
+        system,
+        _controller(model, hw, ref),
+        hw,
+        preset.eval_s,
+        plant_model=plant,
+        q0=ref(0.0)[0],
+        deadline_policy=DEADLINE_POLICY,
+    )
+    t = np.arange(res.q.shape[0]) * 2e-3
+    qr = np.stack([ref(ti)[0] for ti in t])
+    keep = t >= SKIP_S
+    if keep[:-1].sum() < 2:  # stopped inside the transient: count what ran
+        keep[:] = True
+    e_joint = (res.q - qr)[keep]
+    out = {
+        "mse_joint": float((e_joint**2).mean()),
+        "stop_reason": res.stop_reason,
+        "latency_p50_us": res.latency["p50_us"],
+        "latency_p99_us": res.latency["p99_us"],
+        "deadline_misses": res.deadline_misses,
+        "completed_s": res.duration_s,
+    }
+    if violation == "motor_encoder":
+        tau = np.zeros_like(res.q[:-1])
+        tau[:, list(hw.actuator.joints)] = res.u
+        qm = res.q[:-1] + tau / np.asarray(CABLE_STIFFNESS)
+        out["mse_motor"] = float(((qm - qr[:-1])[keep[:-1]] ** 2).mean())
+    else:
+        out["mse_motor"] = out["mse_joint"]
+    if res.stop_reason is not None:  # a safety stop counts as a failed run (MSE over what ran)
+        out["mse_joint_note"] = "safety stop"
+    return out
+
+
+def step_latency(model, n: int = 2000) -> dict:
+    """Controller-step latency of the ID controller with ``model`` on a recorded-like sample stream:
+    wall (perf_counter_ns) and on-CPU (thread_time_ns) percentiles in µs."""
+    from sim import load_system
+
+    system = load_system("wam4")
+    hw = _hardware(system, 0, "none")
+    ref = reference("test", 2.0)
+    ctl = _controller(model, hw, ref)
+    wall, cpu = [], []
+    for k in range(n):
+        q = ref(k * 2e-3)[0] + 1e-3 * np.sin(np.arange(4) + k)
+        t0, c0 = time.perf_counter_ns(), time.thread_time_ns()
+        ctl.step(k * 2_000_000, q)
+        wall.append(time.perf_counter_ns() - t0)
+        cpu.append(time.thread_time_ns() - c0)
+    w, c = np.asarray(wall) / 1e3, np.asarray(cpu) / 1e3
+    return {
+        "wall_p50_us": float(np.percentile(w, 50)),
+        "wall_p99_us": float(np.percentile(w, 99)),
+        "cpu_p50_us": float(np.percentile(c, 50)),
+        "cpu_p99_us": float(np.percentile(c, 99)),
+        "n": n,
+    }
+
+
+def _stats(xs):
+    xs = [x for x in xs if x is not None]
+    return {"mean": float(np.mean(xs)), "std": float(np.std(xs)), "per_seed": xs} if xs else None
+
+
+def run(
+    out_dir,
+    quick: bool = False,
+    seeds: int | None = None,
+    violations=None,
+    progress: bool = True,
+    preset: IdPreset | None = None,
+    models=MODELS,
+) -> dict:
+    """Run the experiment into ``out_dir``; returns the metrics (also written to metrics.json)."""
+    import torch
+
+    from sim import load_system
+
+    torch.set_num_threads(1)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    if preset is None:
+        preset = quick_preset() if quick else full_preset()
+        if seeds is not None:
+            preset.seeds = preset.model_seeds = seeds
+    if violations is not None:
+        preset.violations = tuple(violations)
+    system = load_system("wam4")
+    plant = WamFast()
+    t_start = time.perf_counter()
+    metrics: dict = {"settings": asdict(preset), "variants": {}, "timings_s": {}}
+
+    def log(msg):
+        if progress:
+            print(f"[id-control {time.perf_counter() - t_start:6.1f}s] {msg}", flush=True)
+
+    for violation in preset.violations:
+        t0 = time.perf_counter()
+        train, info = collect(system, plant, preset, out / "data" / f"wam4_{violation}.mcap", violation)
+        cut = int(0.8 * len(train["q"]))
+        test = {k: v[cut:] for k, v in train.items()}
+        train = {k: v[:cut] for k, v in train.items()}
+        sub = {k: v[:: preset.train_stride] for k, v in train.items()}
+        log(f"{violation}: collected {info['recorded_s']:.0f} s, {len(train['q'])} train samples")
+        fitted: dict = {"analytic": [plant]}
+        if "sysid" in models:
+            fitted["sysid"] = [WamFast.fit(train)]
+        if "ffnn" in models:
+            ff, _ = train_ffnn(
+                "wam4",
+                sub,
+                range(preset.model_seeds),
+                preset.epochs["ffnn"],
+                width=preset.width,
+                lr=preset.lr,
+                batch_size=preset.batch_size,
+            )
+            fitted["ffnn"] = [ff.dynamics(k) for k in range(preset.model_seeds)]
+        if "delan" in models:
+            dl, _ = train_delan(
+                "wam4",
+                sub,
+                range(preset.model_seeds),
+                preset.epochs["delan"],
+                width=preset.width,
+                lr=preset.lr,
+                batch_size=preset.batch_size,
+            )
+            fitted["delan"] = [NumpyDelan(dl, k) for k in range(preset.model_seeds)]
+        t_fit = time.perf_counter() - t0
+        log(f"{violation}: models fitted ({t_fit:.0f} s incl. collection)")
+        fit = {m: _stats([tau_nmse(x, test) for x in ms]) for m, ms in fitted.items()}
+        res: dict = {}
+        t0 = time.perf_counter()
+        for m, ms in fitted.items():
+            res[m] = {}
+            for scale in preset.scales:
+                runs = [
+                    track(system, plant, ms[s % len(ms)], scale, s, preset, violation)
+                    for s in range(preset.seeds)
+                ]
+                res[m][f"{scale:g}x"] = {
+                    "mse_joint": _stats([r["mse_joint"] for r in runs]),
+                    "mse_motor": _stats([r["mse_motor"] for r in runs]),
+                    "safety_stops": sum(r["stop_reason"] is not None for r in runs),
+                    "stop_reasons": [r["stop_reason"] for r in runs if r["stop_reason"]],
+                    "latency_p99_us": max(r["latency_p99_us"] for r in runs),
+                    "latency_p50_us": float(np.median([r["latency_p50_us"] for r in runs])),
+                    "deadline_misses": sum(r["deadline_misses"] for r in runs),
+                }
+            log(
+                f"{violation}/{m}: "
+                + ", ".join(f"{k} {v['mse_motor']['mean']:.2e}" for k, v in res[m].items())
+            )
+        metrics["variants"][violation] = {"tracking": res, "fit_tau_nmse_test": fit, "data": info}
+        metrics["timings_s"][violation] = {"collect_fit": t_fit, "track": time.perf_counter() - t0}
+        if violation == preset.violations[0] and "delan" in fitted:
+            n_lat = preset.latency_steps
+            metrics["latency"] = {
+                "delan": step_latency(fitted["delan"][0], n_lat),
+                "analytic": step_latency(plant, n_lat),
+                "deadline_us": 2000.0,
+            }
+            if "ffnn" in fitted:
+                metrics["latency"]["ffnn"] = step_latency(fitted["ffnn"][0], n_lat)
+    metrics["findings"] = findings(metrics)
+    metrics["timings_s"]["total"] = time.perf_counter() - t_start
+    (out / "metrics.json").write_text(json.dumps(metrics, indent=2, default=float))
+    from experiments.control_report import id_figure, id_report
+
+    id_figure(out, metrics)
+    (out / "report.md").write_text(id_report(metrics))
+    log(f"done -> {out}")
+    return metrics
+
+
+def findings(metrics: dict) -> dict:
+    """The paper's qualitative checks on the nominal variant: DeLaN extrapolates better than the FF-NN
+    (ratio of MSE at the highest scale to MSE at 1x, and the MSE at the highest scale)."""
+    v = metrics["variants"].get("none")
+    if v is None or "delan" not in v["tracking"] or "ffnn" not in v["tracking"]:
+        return {}
+    tr = v["tracking"]
+    scales = list(tr["delan"])
+    lo, hi = scales[0], scales[-1]
+
+    def m(model, s):
+        return tr[model][s]["mse_joint"]["mean"]
+
+    out = {
+        f"delan_mse_{hi}": m("delan", hi),
+        f"ffnn_mse_{hi}": m("ffnn", hi),
+        "delan_growth": m("delan", hi) / m("delan", lo),
+        "ffnn_growth": m("ffnn", hi) / m("ffnn", lo),
+        "delan_extrapolates_better_than_ffnn": bool(m("delan", hi) < m("ffnn", hi)),
+        "delan_better_than_ffnn_at_train_velocity": bool(m("delan", lo) < m("ffnn", lo)),
+    }
+    if "sysid" in tr:
+        out["sysid_extrapolates_better_than_delan"] = bool(m("sysid", hi) < m("delan", hi))
+    return out

@@ -1,0 +1,170 @@
+"""report.md and PNG figures of the model-prediction experiment (see :mod:`experiments.model_prediction`)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+LABELS = {
+    "delan-structured": "structured Lagrangian",
+    "delan-blackbox": "black-box Lagrangian",
+    "hnn-structured": "structured Hamiltonian",
+    "hnn-blackbox": "black-box Hamiltonian",
+    "ffnn": "feed-forward network",
+    "sysid": "system identification",
+}
+COLUMNS = (
+    ("tau_nmse", "τ nMSE"),
+    ("inertial_nmse", "Hq̈ nMSE"),
+    ("coriolis_nmse", "c nMSE"),
+    ("gravity_nmse", "g nMSE"),
+    ("state_error", "q̈ nMSE"),
+    ("vpt_s", "VPT (s)"),
+    ("vpt_botev_s", "VPT Botev (s)"),
+    ("energy_drift_J", "energy drift (J)"),
+)
+
+
+def _fmt(m: dict | None, key: str) -> str:
+    if m is None or key not in m or m[key]["mean"] is None or not np.isfinite(m[key]["mean"]):
+        return "–"
+    mean, std = m[key]["mean"], m[key]["std"]
+    if key.startswith("vpt"):
+        return f"{mean:.2f} ± {std:.2f}"
+    return f"{mean:.1e} ± {std:.0e}"
+
+
+def write_report(path: Path, metrics: dict, preset, timings: dict, wall: float) -> None:
+    from experiments.model_prediction import PAPER
+
+    lines = [
+        f"# Model prediction on the 2-link pendulum ({preset.name} preset)",
+        "",
+        f"{preset.seeds} seeds trained stacked per model; wall time {wall:.0f} s. Mean ± std over seeds; "
+        "paper values (10 seeds) from Lutter & Peters' table.",
+        "",
+        "Protocol: τ nMSE and its components on the test letters (character) or on a held-out i.i.d. "
+        "uniform sample (uniform); black-box components via f⁻¹ at structured points; VPT = first time "
+        "the squared joint-angle error exceeds 1e-2 rad² against the true model integrated with the same "
+        f"RK4/ZOH protocol (character {preset.substeps_character}, "
+        f"uniform {preset.substeps_uniform} substeps); "
+        "Botev VPT uses normalised state error > 0.025.",
+        "",
+    ]
+    for ds, title in (("character", "Character data (test letters e, q, v)"), ("uniform", "Uniform data")):
+        if ds not in metrics:
+            continue
+        lines += [f"## {title}", ""]
+        head = (
+            "| model | paper τ nMSE | paper VPT (s) | "
+            + " | ".join(c[1] for c in COLUMNS)
+            + " | epochs | train s |"
+        )
+        lines += [head, "|" + "---|" * (head.count("|") - 1)]
+        for name, m in metrics[ds].items():
+            p = PAPER[ds].get(name)
+            ptau, pvpt = (f"{p[0]:.1e}", p[1]) if p else ("–", "–")
+            t = timings.get(ds, {}).get(name, {})
+            cells = [LABELS.get(name, name) + f" (`{name}`)", ptau, pvpt] + [_fmt(m, c[0]) for c in COLUMNS]
+            cells += [str(t.get("epochs", "")), f"{t.get('train_s', 0):.0f}"]
+            lines.append("| " + " | ".join(cells) + " |")
+        lines.append("")
+    lines += ["## Paper's qualitative claims, checked on this run", ""]
+    for ds in metrics:
+        m = metrics[ds]
+
+        def mean(model, key, m=m):
+            return m.get(model, {}).get(key, {}).get("mean", float("nan"))
+
+        for s in ("delan-structured", "hnn-structured"):
+            if s in m and "ffnn" in m:
+                ok_tau = mean(s, "tau_nmse") < mean("ffnn", "tau_nmse")
+                ok_vpt = mean(s, "vpt_s") > mean("ffnn", "vpt_s")
+                lines.append(
+                    f"- [{ds}] {s} beats ffnn on τ nMSE: {'yes' if ok_tau else 'NO'}; on VPT: "
+                    f"{'yes' if ok_vpt else 'NO'}"
+                )
+        for s, b in (("delan-structured", "delan-blackbox"), ("hnn-structured", "hnn-blackbox")):
+            if s in m and b in m:
+                ok = mean(s, "tau_nmse") < mean(b, "tau_nmse")
+                lines.append(f"- [{ds}] {s} beats {b} on τ nMSE: {'yes' if ok else 'NO'}")
+    lines += [
+        "",
+        "Figures: `fig_inverse_character.png`, `fig_rollout_uniform.png`, `fig_rollout_character.png`.",
+        "",
+    ]
+    path.write_text("\n".join(lines))
+
+
+def write_figures(out: Path, data: dict, raw: dict) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    colors = {
+        "delan-structured": "C0",
+        "delan-blackbox": "C1",
+        "hnn-structured": "C2",
+        "hnn-blackbox": "C3",
+        "ffnn": "C4",
+        "sysid": "C5",
+    }
+    if "character" in raw:
+        test = data["character"]["test"]
+        fig, axes = plt.subplots(2, 4, figsize=(16, 6), sharex=True)
+        for j in range(2):
+            for c, (key, title) in enumerate((("tau", "τ"), ("m", "H q̈"), ("c", "c(q, q̇)"), ("g", "g(q)"))):
+                ax = axes[j, c]
+                ax.plot(test[key][:, j], "k", lw=2, label="truth")
+                for name, pr in raw["character"].items():
+                    if name == "truth":
+                        continue
+                    y = np.nanmean(pr["inverse"][key][..., j], axis=0)
+                    ax.plot(y, color=colors.get(name), lw=1, label=name)
+                ax.set_title(f"{title}, joint {j + 1}")
+        axes[0, 0].legend(fontsize=7)
+        for ax in axes[1]:
+            ax.set_xlabel("test sample (letters e, q, v)")
+        fig.tight_layout()
+        fig.savefig(out / "fig_inverse_character.png", dpi=90)
+        plt.close(fig)
+    for ds in ("uniform", "character"):
+        if ds not in raw:
+            continue
+        d = data[ds]
+        truth = raw[ds]["truth"]
+        B, T1 = truth["q"].shape[:2]
+        t = np.arange(T1) * d["dt"]
+        nb = min(B, 2)
+        fig, axes = plt.subplots(nb * 2, 4, figsize=(16, 3 * nb * 2), sharex=True, squeeze=False)
+        for b in range(nb):
+            for j in range(2):
+                row = axes[2 * b + j]
+                for c, key in enumerate(("q", "qd", "p", "energy")):
+                    ax = row[c]
+                    if key == "energy" and j == 1:
+                        ax.axis("off")
+                        continue
+                    yt = truth[key][b] if key == "energy" else truth[key][b, :, j]
+                    ax.plot(t, yt, "k", lw=2, label="truth")
+                    for name, pr in raw[ds].items():
+                        if name == "truth":
+                            continue
+                        ro = pr["rollout"]
+                        if key == "p" and "p" not in ro:
+                            continue
+                        y = ro[key][:, b] if key == "energy" else ro[key][:, b, :, j]
+                        with np.errstate(all="ignore"):
+                            ym = np.nanmedian(y, axis=0)
+                        ax.plot(t, ym, color=colors.get(name), lw=1, label=name)
+                    lim = np.nanmax(np.abs(yt)) * 2 + 1e-3
+                    ax.set_ylim(-lim if key != "energy" else np.nanmin(yt) - lim / 2, lim)
+                    ax.set_title(
+                        f"{ds} {d['traj'][b]['label']}: {key}" + ("" if key == "energy" else f"[{j + 1}]")
+                    )
+        axes[0, 0].legend(fontsize=7)
+        fig.tight_layout()
+        fig.savefig(out / f"fig_rollout_{ds}.png", dpi=80)
+        plt.close(fig)

@@ -1,0 +1,180 @@
+"""Evaluation metrics of the paper, per seed, and their mean +- std over seeds.
+
+All functions take a :class:`learners.models.base.StackedModel` (S seeds evaluated at once) and
+numpy arrays ``[B, n]`` (or trajectories ``[B, T, n]``); per-seed results are ``[S]`` arrays.
+
+- nMSE: ``mean_{b, j} (x_hat - x)^2 / var_j(x)`` (per-joint variance of the target over the test set)
+  of the torque and of its components: inertial ``H qdd``, Coriolis/centrifugal ``c``, gravity ``g``;
+  components of black-box models come from f^-1 at structured points (see ``models.base``).
+- samples where a model's inverse is undefined (black-box Hamiltonian whose p(q, qd) did not converge)
+  are excluded from the nMSEs and counted in ``inverse_invalid_frac``.
+- ``state_error``: nMSE of the forward model's acceleration qdd (the state derivative); samples where
+  the forward map is undefined (singular black-box Hessian) are counted in ``forward_invalid_frac``
+  and excluded.
+- valid prediction time (:func:`valid_prediction_time`): ``"paper"`` preset - first time the squared
+  joint-angle error ``||q_hat - q||^2`` exceeds 1e-2 rad^2; ``"botev"`` - first time
+  ``||x_hat - x|| / (||x_hat|| + ||x||)`` exceeds 0.025 with ``x = (q, qd)``. A diverged
+  (undefined) step ends the valid time.
+- energy drift: ``max_t |E_t - E_0|`` (J) of the model's own energy along its rollout.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from learners.losses import rk4_rollout
+from learners.models.base import StackedModel
+
+VPT_PRESETS = {"paper": 1e-2, "botev": 0.025}
+
+
+def summarize(per_seed) -> dict:
+    """``{"mean", "std", "per_seed"}`` of a per-seed metric (NaN seeds ignored in mean/std)."""
+    a = np.asarray(per_seed, dtype=np.float64)
+    finite = a[np.isfinite(a)]
+    mean = float(finite.mean()) if finite.size else float("nan")
+    std = float(finite.std()) if finite.size else float("nan")
+    return {"mean": mean, "std": std, "per_seed": [float(x) if np.isfinite(x) else None for x in a]}
+
+
+def nmse(pred: np.ndarray, target: np.ndarray, valid: np.ndarray | None = None) -> np.ndarray:
+    """Per-seed nMSE: pred ``[S, B, n]``, target ``[B, n]`` -> ``[S]``."""
+    var = np.maximum(target.var(axis=0), 1e-12)
+    err = (pred - target[None]) ** 2 / var
+    if valid is None:
+        return err.mean(axis=(1, 2))
+    err = np.where(valid[..., None], err, 0.0)
+    return err.sum(axis=(1, 2)) / np.maximum(valid.sum(axis=1) * target.shape[1], 1)
+
+
+def _np(x: torch.Tensor) -> np.ndarray:
+    return x.detach().to(torch.float64).numpy()
+
+
+def _t(model: StackedModel, x: np.ndarray) -> torch.Tensor:
+    return model._t(np.asarray(x, dtype=np.float64))
+
+
+def inverse_metrics(
+    model: StackedModel, test: dict[str, np.ndarray], chunk: int = 4096
+) -> dict[str, np.ndarray]:
+    """tau / inertial / coriolis / gravity nMSE and forward-model state error, per seed.
+
+    ``test`` needs ``q, qd, qdd, tau`` and, for the components, ``m`` (= H qdd), ``c``, ``g``.
+    """
+    q, qd, qdd, tau = (np.asarray(test[k], dtype=np.float64) for k in ("q", "qd", "qdd", "tau"))
+    outs: dict[str, list] = {k: [] for k in ("tau", "m", "c", "g", "qdd", "valid")}
+    for s in range(0, len(q), chunk):
+        sl = slice(s, s + chunk)
+        qt, qdt, qddt, taut = (_t(model, x[sl]) for x in (q, qd, qdd, tau))
+        with torch.no_grad():
+            outs["tau"].append(_np(model.inverse_t(qt, qdt, qddt)))
+            outs["m"].append(_np(model.inertial_t(qt, qddt)))
+            outs["c"].append(_np(model.coriolis_t(qt, qdt)))
+            outs["g"].append(_np(model.gravity_t(qt)))
+            f, v = model.forward_t(qt, qdt, taut)
+            outs["qdd"].append(_np(f))
+            outs["valid"].append(_np(v).astype(bool))
+    cat = {k: np.concatenate(v, axis=1) for k, v in outs.items()}
+    valid = cat["valid"] & np.isfinite(cat["qdd"]).all(-1)
+    inv_ok = np.isfinite(cat["tau"]).all(-1)
+    res = {"tau_nmse": nmse(np.nan_to_num(cat["tau"]), tau, inv_ok)}
+    for key, name in (("m", "inertial_nmse"), ("c", "coriolis_nmse"), ("g", "gravity_nmse")):
+        if key in test:
+            ok = np.isfinite(cat[key]).all(-1)
+            res[name] = nmse(np.nan_to_num(cat[key]), np.asarray(test[key], dtype=np.float64), ok)
+    res["inverse_invalid_frac"] = 1.0 - inv_ok.mean(axis=1)
+    res["state_error"] = nmse(np.where(valid[..., None], cat["qdd"], 0.0), qdd, valid)
+    res["forward_invalid_frac"] = 1.0 - valid.mean(axis=1)
+    res["_pred"] = cat  # raw predictions for figures
+    return res
+
+
+def rollout(
+    model: StackedModel, q0, qd0, tau, dt: float, substeps: int = 1, p0=None, backend: str = "auto"
+) -> dict[str, np.ndarray]:
+    """Roll the model out from ``q0, qd0 [B, n]`` under ``tau [B, T, n]`` (ZOH, RK4 substeps).
+
+    Hamiltonian models integrate (q, p) from ``p0`` (default: the model's own p(q0, qd0)).
+    ``backend``: ``"auto"`` uses the model's ``fast_rollout`` (Warp, structured models) when it has one,
+    ``"torch"`` always the torch RK4 of :func:`learners.losses.rk4_rollout`.
+    Returns ``q, qd [S,B,T+1,n]``, ``p`` (Hamiltonian models), ``valid [S,B,T+1]``, ``energy [S,B,T+1]``
+    (NaN for models without energy).
+    """
+    S = model.S
+    q0t, qd0t = _t(model, q0), _t(model, qd0)
+    taut = (
+        torch.as_tensor(np.asarray(tau, dtype=np.float64), dtype=model.dtype)
+        .unsqueeze(0)
+        .expand(S, -1, -1, -1)
+    )
+    with torch.no_grad():
+        if model.coords == "p":
+            v0 = model.to_native(q0t, qd0t) if p0 is None else _t(model, p0)
+        else:
+            v0 = qd0t
+        fast = getattr(model, "fast_rollout", None) if backend == "auto" else None
+        res = fast(q0t, v0, taut, dt, substeps) if fast is not None else None
+        q, v, ok = res if res is not None else rk4_rollout(model, q0t, v0, taut, dt, substeps)
+        B, T1 = q.shape[1], q.shape[2]
+        flat = lambda x: x.reshape(S, B * T1, -1)  # noqa: E731
+        out = {"q": _np(q), "valid": _np(ok).astype(bool)}
+        if model.coords == "p":
+            out["p"] = _np(v)
+            qd = model.velocity(flat(q), flat(v)).reshape(q.shape)
+        else:
+            qd = v
+        out["qd"] = _np(qd)
+        if model.has_energy:
+            if model.coords == "p":
+                T, V = (
+                    model.ref.energy(flat(q), flat(v))
+                    if hasattr(model, "ref")
+                    else _ham_energy(model, flat(q), flat(v))
+                )
+            else:
+                T, V = model.energy_t(flat(q), flat(qd))
+            out["energy"] = _np(T + V).reshape(S, B, T1)
+        else:
+            out["energy"] = np.full((S, B, T1), np.nan)
+    return out
+
+
+def _ham_energy(model, q, p):
+    H = model.hamiltonian_t(q, p)
+    V = model.hamiltonian_t(q, torch.zeros_like(p))
+    return H - V, V
+
+
+def valid_prediction_time(
+    q_pred, q_true, dt: float, preset: str = "paper", qd_pred=None, qd_true=None, valid=None
+) -> np.ndarray:
+    """First time (s) the error exceeds the preset threshold; ``[S, B]``. Full horizon if never.
+
+    q_pred ``[S,B,T+1,n]``, q_true ``[B,T+1,n]``; ``botev`` also needs the velocities.
+    """
+    thr = VPT_PRESETS[preset]
+    if preset == "paper":
+        err = ((q_pred - q_true[None]) ** 2).sum(-1)
+    else:
+        x_hat = np.concatenate([q_pred, qd_pred], -1)
+        x = np.concatenate([q_true, qd_true], -1)[None]
+        err = np.linalg.norm(x_hat - x, axis=-1) / (
+            np.linalg.norm(x_hat, axis=-1) + np.linalg.norm(x, axis=-1) + 1e-12
+        )
+    bad = ~(err <= thr)  # NaN counts as exceeded
+    if valid is not None:
+        bad |= ~valid
+    T1 = q_pred.shape[2]
+    first = np.where(bad.any(-1), bad.argmax(-1), T1)
+    return first * dt
+
+
+def energy_drift(energy: np.ndarray) -> np.ndarray:
+    """``max_t |E_t - E_0|`` per seed and trajectory ``[S, B]`` (NaN if the rollout diverged)."""
+    return (
+        np.nanmax(np.abs(energy - energy[..., :1]), axis=-1)
+        if np.isfinite(energy).any()
+        else np.full(energy.shape[:2], np.nan)
+    )

@@ -1,0 +1,229 @@
+"""``delan-structured`` and ``hnn-structured``: wrappers over :mod:`learners.reference`.
+
+The structured maths (Cholesky mass matrix ``H = L L^T + eps I`` with softplus shift ``alpha``,
+potential ``V(q)``, Euler-Lagrange / Hamilton equations) lives in
+:class:`learners.reference.StructuredLagrangianRef` / :class:`~learners.reference.StructuredHamiltonianRef`
+(stacked weights ``[S, ...]``, states ``[S, B, n]``); these classes adapt them to
+:class:`learners.models.base.StackedModel`. When :mod:`learners.warp_bridge` is importable and
+``use_warp=True`` its Warp launches (hand-written adjoints) are used for the training hot path
+(inverse / forward / Hamilton's equations), else the torch reference. On the 2-core CPU of this
+project the Warp path agrees to 1e-15 (float64) but is slower than the reference, so it is off by
+default.
+
+The structured Hamiltonian's state is (q, p); in (q, qd) coordinates ``p = H qd`` and
+``qdd = d/dt (H^-1 p) = (dH^-1/dq . qd) p + H^-1 pdot`` (a directional derivative along qd).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+
+from learners.models.base import StackedModel
+from learners.reference import MLPSpec, StructuredHamiltonianRef, StructuredLagrangianRef
+
+
+def _spec(n_dof, width, depth, activation, continuous, alpha, eps, shared_trunk) -> MLPSpec:
+    return MLPSpec(
+        n_dof=n_dof,
+        width=width,
+        depth=depth,
+        activation=activation,
+        sincos=tuple(bool(c) for c in (continuous or [False] * n_dof)),
+        alpha=alpha,
+        eps=eps,
+        shared_trunk=shared_trunk,
+    )
+
+
+def _directional(y: torch.Tensor, x: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    """Per-sample ``(dy/dx) v`` by the double-backward trick (y [S,B,n] computed from x [S,B,n])."""
+    u = torch.zeros_like(y, requires_grad=True)
+    (gx,) = torch.autograd.grad(y, x, grad_outputs=u, create_graph=True)
+    (jv,) = torch.autograd.grad(gx, u, grad_outputs=v, create_graph=True)
+    return jv
+
+
+class _StructuredWrapper(StackedModel):
+    ref_cls: type = StructuredLagrangianRef
+
+    def __init__(
+        self,
+        n_dof: int,
+        seeds: Sequence[int],
+        width: int = 64,
+        depth: int = 2,
+        activation: str = "tanh",
+        continuous: Sequence[bool] | None = None,
+        alpha: float = 1.0,
+        eps: float = 1e-2,
+        shared_trunk: bool = False,
+        dtype: torch.dtype = torch.float32,
+        use_warp: bool = False,
+    ):
+        super().__init__(n_dof, seeds, dtype)
+        self.spec = _spec(n_dof, width, depth, activation, continuous, alpha, eps, shared_trunk)
+        self.ref = self.ref_cls(self.spec, self.seeds, dtype)
+        self.use_warp = bool(use_warp)
+        self.config = dict(
+            width=width,
+            depth=depth,
+            activation=activation,
+            continuous=list(self.spec.sincos),
+            alpha=alpha,
+            eps=eps,
+            shared_trunk=shared_trunk,
+        )
+
+
+def _bridge():
+    """:mod:`learners.warp_bridge`, or None where it (or Warp) is unavailable."""
+    try:
+        from learners import warp_bridge
+    except ImportError:  # pragma: no cover - depends on the environment
+        return None
+    return warp_bridge
+
+
+def _fast_rollout(self, q0, v0, tau, dt: float, substeps: int):
+    """RK4 rollout through :func:`learners.warp_bridge.warp_rollout` (no gradients needed here):
+    ``(x, v, valid)`` like :func:`learners.losses.rk4_rollout`, or None without the bridge."""
+    wb = _bridge()
+    if wb is None:
+        return None
+    x, v = wb.warp_rollout(self.ref, q0.contiguous(), v0.contiguous(), tau.contiguous(), dt, substeps)
+    ok = torch.isfinite(x).all(-1) & torch.isfinite(v).all(-1)
+    ok = torch.cummin(ok.to(torch.int8), dim=2).values.bool()
+    nan = torch.full_like(x, float("nan"))
+    return torch.where(ok[..., None], x, nan), torch.where(ok[..., None], v, nan), ok
+
+
+_StructuredWrapper.fast_rollout = _fast_rollout
+
+
+class StructuredLagrangian(_StructuredWrapper):
+    """Structured DeLaN: networks for L(q) (Cholesky of H) and V(q)."""
+
+    name = "delan-structured"
+    coords = "qd"
+    ref_cls = StructuredLagrangianRef
+
+    def inverse_t(self, q, qd, qdd):
+        wb = _bridge() if self.use_warp else None
+        if wb is not None:
+            return wb.warp_inverse(self.ref, self._t(q), self._t(qd), self._t(qdd))
+        return self.ref.inverse(self._t(q), self._t(qd), self._t(qdd))
+
+    def inverse_forward_t(self, q, qd, qdd, tau):
+        """(tau_hat = f^-1(q, qd, qdd), qdd_hat = f(q, qd, tau), valid) from one decomposition."""
+        if self.use_warp and _bridge() is not None:
+            qdd_hat, valid = self.forward_t(q, qd, tau)
+            return self.inverse_t(q, qd, qdd), qdd_hat, valid
+        q, qd, qdd, tau = self._t(q), self._t(qd), self._t(qdd), self._t(tau)
+        hqdd, c, g = self.ref.decomposition(q, qd, qdd)
+        chol = torch.linalg.cholesky(self.ref.mass_matrix(q))
+        qdd_hat = torch.cholesky_solve((tau - c - g)[..., None], chol)[..., 0]
+        return hqdd + c + g, qdd_hat, torch.isfinite(qdd_hat).all(-1)
+
+    def decomposition_t(self, q, qd, qdd):
+        """(H qdd, c, g), each [S, B, n]."""
+        return self.ref.decomposition(self._t(q), self._t(qd), self._t(qdd))
+
+    def forward_t(self, q, qd, tau):
+        wb = _bridge() if self.use_warp else None
+        if wb is not None:
+            qdd = wb.warp_forward(self.ref, self._t(q), self._t(qd), self._t(tau))
+        else:
+            qdd = self.ref.forward(self._t(q), self._t(qd), self._t(tau))
+        return qdd, torch.isfinite(qdd).all(-1)
+
+    def mass_matrix_t(self, q):
+        return self.ref.mass_matrix(self._t(q))
+
+    def gravity_t(self, q):
+        return self.ref.gravity(self._t(q))
+
+    def coriolis_t(self, q, qd):
+        return self.ref.coriolis(self._t(q), self._t(qd))
+
+    def inertial_t(self, q, qdd):
+        return self.mass_matrix_t(q).matmul(self._t(qdd).unsqueeze(-1)).squeeze(-1)
+
+    def energy_t(self, q, qd):
+        return self.ref.energy(self._t(q), self._t(qd))
+
+
+class StructuredHamiltonian(_StructuredWrapper):
+    """Structured HNN: networks for the Cholesky factor of H^-1(q) and V(q); state (q, p)."""
+
+    name = "hnn-structured"
+    coords = "p"
+    ref_cls = StructuredHamiltonianRef
+
+    def rhs_native_t(self, q, p, tau):
+        """``(qd, pdot)`` from Hamilton's equations."""
+        wb = _bridge() if self.use_warp else None
+        if wb is not None:
+            return wb.warp_forward(self.ref, self._t(q), self._t(p), self._t(tau))
+        return self.ref.forward(self._t(q), self._t(p), self._t(tau))
+
+    def inverse_native_t(self, q, p, pdot):
+        wb = _bridge() if self.use_warp else None
+        if wb is not None:
+            return wb.warp_inverse(self.ref, self._t(q), self._t(p), self._t(pdot))
+        return self.ref.inverse(self._t(q), self._t(p), self._t(pdot))
+
+    def to_native(self, q, qd):
+        minv = self.ref.inverse_mass_matrix(self._t(q))
+        return torch.linalg.solve(minv, self._t(qd).unsqueeze(-1)).squeeze(-1)
+
+    def velocity(self, q, p):
+        return self.ref.inverse_mass_matrix(q).matmul(p.unsqueeze(-1)).squeeze(-1)
+
+    def rhs_t(self, q, p, tau):
+        qd, pdot = self.rhs_native_t(q, p, tau)
+        return qd, pdot, torch.isfinite(qd).all(-1) & torch.isfinite(pdot).all(-1)
+
+    def _minv_dot_p(self, q, p, qd):
+        """(H^-1 p, (d/dt H^-1) p) with dq/dt = qd and p held."""
+        with torch.enable_grad():
+            qv = q if q.requires_grad else q.detach().requires_grad_(True)
+            y = self.ref.inverse_mass_matrix(qv).matmul(p.unsqueeze(-1)).squeeze(-1)
+            return y, _directional(y, qv, qd)
+
+    def forward_t(self, q, qd, tau):
+        q, qd, tau = self._t(q), self._t(qd), self._t(tau)
+        p = self.to_native(q, qd)
+        _, pdot = self.ref.forward(q, p, tau)
+        with torch.enable_grad():
+            qv = q if q.requires_grad else q.detach().requires_grad_(True)
+            minv = self.ref.inverse_mass_matrix(qv)
+            y = minv.matmul(p.unsqueeze(-1)).squeeze(-1)
+            dminv_p = _directional(y, qv, qd)
+        qdd = dminv_p + minv.matmul(pdot.unsqueeze(-1)).squeeze(-1)
+        return qdd, torch.isfinite(qdd).all(-1)
+
+    def inverse_t(self, q, qd, qdd):
+        q, qd, qdd = self._t(q), self._t(qd), self._t(qdd)
+        p = self.to_native(q, qd)
+        with torch.enable_grad():
+            qv = q if q.requires_grad else q.detach().requires_grad_(True)
+            minv = self.ref.inverse_mass_matrix(qv)
+            y = minv.matmul(p.unsqueeze(-1)).squeeze(-1)
+            dminv_p = _directional(y, qv, qd)
+        pdot = torch.linalg.solve(minv, (qdd - dminv_p).unsqueeze(-1)).squeeze(-1)
+        return self.ref.inverse(q, p, pdot)
+
+    def mass_matrix_t(self, q):
+        return self.ref.mass_matrix(self._t(q))
+
+    def gravity_t(self, q):
+        return self.ref.gravity(self._t(q))
+
+    def inertial_t(self, q, qdd):
+        return self.mass_matrix_t(q).matmul(self._t(qdd).unsqueeze(-1)).squeeze(-1)
+
+    def energy_t(self, q, qd):
+        q, qd = self._t(q), self._t(qd)
+        return self.ref.energy(q, self.to_native(q, qd))

@@ -1,0 +1,330 @@
+"""Stacked-seed training: S seeds as one model, Adam + weight decay, checkpoints, resume.
+
+Seeds are independent by construction: every weight tensor has a leading seed axis, seed ``s`` is
+initialised from ``Generator(seed_s)`` and shuffles its data with its own generator (seeded
+``seed_s + DATA_SEED_OFFSET``), the loss is ``sum_s loss_s`` and Adam / weight decay act element-wise
+- so training S stacked seeds equals S separate runs (tested to 1e-10 in float64).
+
+Defaults follow the paper's hyper-parameter table (:data:`SYSTEM_DEFAULTS`); any field of
+:class:`TrainConfig` can come from a TOML file (``[train]`` table or top level) and CLI overrides.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from learners.checkpoint import dataset_hash, load_checkpoint, save_checkpoint
+from learners.errors import ConfigError, DatasetMismatchError, NonFiniteLossError
+from learners.losses import LOSSES, compute_loss, inverse_weights
+from learners.models.base import StackedModel
+from learners.registry import MODEL_NAMES, build_model
+
+DATA_SEED_OFFSET = 7_919_000
+
+# The paper's Table (hyper-parameters of DeLaN per system); lr 1e-4, weight decay 1e-5, Adam for all.
+SYSTEM_DEFAULTS: dict[str, dict] = {
+    "pendulum2": dict(width=64, depth=2, activation="tanh", batch_size=512),
+    "cartpole": dict(width=256, depth=2, activation="softplus", batch_size=1024),
+    "furuta": dict(width=128, depth=2, activation="softplus", batch_size=1024),
+    "wam4": dict(width=128, depth=2, activation="softplus", batch_size=1024),
+}
+
+
+@dataclass
+class TrainConfig:
+    model: str = "delan-structured"
+    system: str = "pendulum2"
+    seeds: list[int] = field(default_factory=lambda: [0])
+    width: int = 64
+    depth: int = 2
+    activation: str = "tanh"
+    batch_size: int = 512
+    lr: float = 1e-4
+    weight_decay: float = 1e-5
+    epochs: int = 1000
+    loss: str = "auto"  # auto, inverse, forward, combined, hamiltonian, multistep
+    multistep_k: int = 5  # multistep: predicted steps per window
+    dt: float = 0.0  # multistep: sample period of the data (s)
+    substeps: int = 1  # multistep: RK4 steps per sample
+    dtype: str = "float32"
+    alpha: float = 1.0  # softplus shift of the Cholesky diagonal (structured models)
+    eps: float = 1e-2  # offset on the diagonal (structured models)
+    continuous: list[bool] | None = None  # sin/cos feature per joint; None: from the system
+    val_every: int = 10  # epochs between validation passes (0: never)
+    patience: int = 0  # early stopping after this many validations without improvement (0: off)
+    checkpoint_every: int = 0  # epochs between checkpoints (0: only at the end)
+    progress: bool = True
+    ridge: float = 1e-6  # sysid
+    consistent: bool = False  # sysid: physically consistent fit
+
+    def __post_init__(self) -> None:
+        if self.model not in MODEL_NAMES:
+            raise ConfigError(f"unknown model {self.model!r}; known: {', '.join(MODEL_NAMES)}")
+        if isinstance(self.seeds, int):
+            self.seeds = list(range(self.seeds))
+        self.seeds = [int(s) for s in self.seeds]
+        if not self.seeds or len(set(self.seeds)) != len(self.seeds):
+            raise ConfigError(f"seeds must be a non-empty list of distinct integers, got {self.seeds}")
+        if self.loss not in LOSSES:
+            raise ConfigError(f"unknown loss {self.loss!r}; known: {', '.join(LOSSES)}")
+        if self.dtype not in ("float32", "float64"):
+            raise ConfigError(f"dtype must be float32 or float64, got {self.dtype!r}")
+        for k in ("width", "depth", "batch_size", "epochs"):
+            if int(getattr(self, k)) < (0 if k == "epochs" else 1):
+                raise ConfigError(f"{k} must be positive, got {getattr(self, k)}")
+
+    @property
+    def torch_dtype(self) -> torch.dtype:
+        return getattr(torch, self.dtype)
+
+
+def make_config(system: str = "pendulum2", toml_path: str | Path | None = None, **overrides) -> TrainConfig:
+    """System defaults, then the TOML file, then ``overrides`` (``None`` values are ignored)."""
+    values: dict = {"system": system, **SYSTEM_DEFAULTS.get(system, {})}
+    if toml_path is not None:
+        try:
+            with open(toml_path, "rb") as f:
+                doc = tomllib.load(f)
+        except (OSError, tomllib.TOMLDecodeError) as exc:
+            raise ConfigError(f"cannot read config {toml_path}: {exc}") from exc
+        doc = doc.get("train", doc)
+        values.update(doc)
+    values.update({k: v for k, v in overrides.items() if v is not None})
+    known = {f.name for f in fields(TrainConfig)}
+    unknown = sorted(set(values) - known)
+    if unknown:
+        raise ConfigError(f"unknown config key(s): {', '.join(unknown)}; known: {', '.join(sorted(known))}")
+    if values.get("system") != system and "width" not in overrides:
+        pass
+    return TrainConfig(**values)
+
+
+def build_from_config(cfg: TrainConfig, n_dof: int) -> StackedModel:
+    continuous = cfg.continuous if cfg.continuous is not None else None
+    return build_model(
+        cfg.model,
+        n_dof,
+        cfg.seeds,
+        width=cfg.width,
+        depth=cfg.depth,
+        activation=cfg.activation,
+        continuous=continuous,
+        dtype=cfg.torch_dtype,
+        alpha=cfg.alpha,
+        eps=cfg.eps,
+        system=cfg.system,
+        ridge=cfg.ridge,
+        consistent=cfg.consistent,
+    )
+
+
+class Trainer:
+    """Trains a stacked model on ``train`` arrays (dict of ``[N, n]`` numpy arrays).
+
+    ``run()`` returns the history dict: ``train_loss`` (per epoch, list of per-seed values),
+    ``val_loss`` (list of ``(epoch, per-seed)``), ``epochs_done``.
+    """
+
+    def __init__(
+        self,
+        cfg: TrainConfig,
+        train: dict[str, np.ndarray],
+        val: dict[str, np.ndarray] | None = None,
+        checkpoint_path: str | Path | None = None,
+        model: StackedModel | None = None,
+    ):
+        self.cfg = cfg
+        self.traj_id = None if "traj_id" not in train else np.asarray(train["traj_id"])
+        self.train_np = {k: np.asarray(v) for k, v in train.items() if np.asarray(v).ndim == 2}
+        self.val_np = (
+            None if val is None else {k: np.asarray(v) for k, v in val.items() if np.asarray(v).ndim == 2}
+        )
+        n_dof = self.train_np["q"].shape[1]
+        self.model = model if model is not None else build_from_config(cfg, n_dof)
+        self.model.fit_scales(self.train_np)
+        self.hash = dataset_hash(self.train_np, self.val_np)
+        self.checkpoint_path = Path(checkpoint_path) if checkpoint_path else None
+        dt = cfg.torch_dtype if cfg.model != "sysid" else torch.float64
+        self.train_t = {k: torch.as_tensor(v, dtype=dt) for k, v in self.train_np.items()}
+        self.val_t = (
+            None if self.val_np is None else {k: torch.as_tensor(v, dtype=dt) for k, v in self.val_np.items()}
+        )
+        self.weights = {k: torch.as_tensor(v, dtype=dt) for k, v in inverse_weights(self.train_np).items()}
+        if cfg.loss == "multistep":
+            if cfg.dt <= 0:
+                raise ConfigError("the multistep loss needs the data's sample period: set dt > 0")
+            self.train_t = self._windows(self.train_t, self.traj_id)
+            self.val_t = None if self.val_t is None else self._windows(self.val_t, None)
+        params = [p for p in self.model.parameters() if p.requires_grad]
+        self.optimizer = (
+            torch.optim.Adam(params, lr=cfg.lr, weight_decay=cfg.weight_decay) if params else None
+        )
+        self.data_gens = [torch.Generator().manual_seed(s + DATA_SEED_OFFSET) for s in cfg.seeds]
+        self.epoch = 0
+        self.history: dict = {"train_loss": [], "val_loss": [], "epochs_done": 0}
+        self.best_val = math.inf
+        self.bad_checks = 0
+
+    # ---- state -----------------------------------------------------------------------------
+    def state(self) -> dict:
+        return {
+            "config": asdict(self.cfg),
+            "dataset_hash": self.hash,
+            "epoch": self.epoch,
+            "model_name": self.model.name,
+            "n_dof": self.model.n_dof,
+            "model_state": self.model.state_dict(),
+            "optimizer_state": self.optimizer.state_dict() if self.optimizer else {},
+            "rng_states": [g.get_state() for g in self.data_gens],
+            "history": self.history,
+            "early_stopping": [self.best_val, self.bad_checks],
+        }
+
+    def save(self, path: str | Path | None = None) -> None:
+        path = path or self.checkpoint_path
+        if path is not None:
+            save_checkpoint(path, self.state())
+
+    def resume(self, path: str | Path | None = None) -> None:
+        """Restore model, optimiser, data-order RNG and history; refuses another data set or model."""
+        path = path or self.checkpoint_path
+        ck = load_checkpoint(path, expected_dataset_hash=self.hash)
+        if ck["config"]["model"] != self.cfg.model or ck["config"]["seeds"] != self.cfg.seeds:
+            raise DatasetMismatchError(
+                f"checkpoint {path} holds model {ck['config']['model']} seeds {ck['config']['seeds']}, "
+                f"not {self.cfg.model} seeds {self.cfg.seeds}"
+            )
+        self.model.load_state_dict(ck["model_state"])
+        if self.optimizer is not None:
+            self.optimizer.load_state_dict(ck["optimizer_state"])
+        for g, s in zip(self.data_gens, ck["rng_states"], strict=True):
+            g.set_state(s)
+        self.epoch = int(ck["epoch"])
+        self.history = ck["history"]
+        self.best_val, self.bad_checks = ck.get("early_stopping", [math.inf, 0])
+
+    # ---- loop ------------------------------------------------------------------------------
+    def _batch(self, data: dict[str, torch.Tensor], idx: torch.Tensor) -> dict[str, torch.Tensor]:
+        return {k: v[idx] for k, v in data.items()}
+
+    def _windows(self, data: dict[str, torch.Tensor], traj_id) -> dict[str, torch.Tensor]:
+        """Consecutive windows of k + 1 samples within one trajectory: q, v [Nw, k+1, n], tau [Nw, k, n]."""
+        k = self.cfg.multistep_k
+        N = data["q"].shape[0]
+        tid = np.zeros(N, dtype=np.int64) if traj_id is None else np.asarray(traj_id)
+        starts = [i for i in range(N - k) if tid[i] == tid[i + k]]
+        if not starts:
+            raise ConfigError(f"no window of {k + 1} consecutive samples in the data set")
+        idx = torch.as_tensor(starts)[:, None] + torch.arange(k + 1)[None]
+        vkey = "p" if self.model.coords == "p" else "qd"
+        return {"q": data["q"][idx], "v": data[vkey][idx], "tau": data["tau"][idx[:, :k]]}
+
+    def _loss(
+        self, data: dict[str, torch.Tensor], idx: torch.Tensor, stats: dict | None = None
+    ) -> torch.Tensor:
+        b = self._batch(data, idx)
+        if self.cfg.loss != "multistep":
+            return compute_loss(self.cfg.loss, self.model, b, self.weights, stats)
+        from learners.losses import multistep_loss
+
+        q, v = b["q"], b["v"]
+        return multistep_loss(
+            self.model,
+            q[:, :, 0],
+            v[:, :, 0],
+            b["tau"],
+            q[:, :, 1:],
+            v[:, :, 1:],
+            self.cfg.dt,
+            self.weights,
+            self.cfg.substeps,
+        )
+
+    def evaluate_loss(self, data: dict[str, torch.Tensor]) -> np.ndarray:
+        """Per-seed loss on the whole of ``data`` (no parameter update)."""
+        S = self.model.S
+        N = next(iter(data.values())).shape[0]
+        idx = torch.arange(N).expand(S, N)
+        with torch.no_grad():
+            loss = self._loss(data, idx)
+        return loss.detach().double().numpy()
+
+    def run(self) -> dict:
+        cfg = self.cfg
+        if cfg.model == "sysid":
+            self.model.fit(self.train_np)
+            self.epoch = cfg.epochs
+            self.history["epochs_done"] = self.epoch
+            self.save()
+            return self.history
+        from tqdm import tqdm
+
+        N = self.train_t["q"].shape[0]
+        bs = min(cfg.batch_size, N)
+        n_batches = math.ceil(N / bs)
+        bar = tqdm(
+            range(self.epoch, cfg.epochs),
+            desc=f"{cfg.model} x{self.model.S}",
+            disable=not cfg.progress,
+            initial=self.epoch,
+            total=cfg.epochs,
+            leave=False,
+        )
+        for epoch in bar:
+            perms = torch.stack([torch.randperm(N, generator=g) for g in self.data_gens])
+            total = torch.zeros(self.model.S, dtype=torch.float64)
+            for k in range(n_batches):
+                idx = perms[:, k * bs : (k + 1) * bs]
+                loss = self._loss(self.train_t, idx)
+                bad = ~torch.isfinite(loss.detach())
+                if bool(bad.any()):
+                    seeds = [cfg.seeds[i] for i in torch.nonzero(bad).flatten().tolist()]
+                    raise NonFiniteLossError(
+                        f"non-finite {cfg.loss} loss at epoch {epoch + 1} (batch {k + 1}/{n_batches}) "
+                        f"for seed(s) {seeds} of {cfg.model}; the last good checkpoint is kept"
+                        + (f" at {self.checkpoint_path}" if self.checkpoint_path else ""),
+                        epoch=epoch + 1,
+                        seeds=seeds,
+                    )
+                self.optimizer.zero_grad(set_to_none=True)
+                loss.sum().backward()
+                self.optimizer.step()
+                total += loss.detach().double() * idx.shape[1] / N
+            self.epoch = epoch + 1
+            self.history["train_loss"].append(total.tolist())
+            self.history["epochs_done"] = self.epoch
+            post = {"loss": f"{total.mean().item():.3e}"}
+            stop = False
+            if self.val_t is not None and cfg.val_every and self.epoch % cfg.val_every == 0:
+                vl = self.evaluate_loss(self.val_t)
+                self.history["val_loss"].append([self.epoch, vl.tolist()])
+                post["val"] = f"{vl.mean():.3e}"
+                if vl.mean() < self.best_val:
+                    self.best_val, self.bad_checks = float(vl.mean()), 0
+                else:
+                    self.bad_checks += 1
+                    stop = cfg.patience > 0 and self.bad_checks >= cfg.patience
+            bar.set_postfix(post)
+            if cfg.checkpoint_every and self.epoch % cfg.checkpoint_every == 0:
+                self.save()
+            if stop:
+                self.history["early_stopped"] = self.epoch
+                break
+        bar.close()
+        self.save()
+        return self.history
+
+
+def load_trained(path: str | Path, expected_dataset_hash: str | None = None) -> tuple[StackedModel, dict]:
+    """Rebuild the model stored in a checkpoint; returns ``(model, checkpoint dict)``."""
+    ck = load_checkpoint(path, expected_dataset_hash)
+    cfg = TrainConfig(**ck["config"])
+    model = build_from_config(cfg, int(ck["n_dof"]))
+    model.load_state_dict(ck["model_state"])
+    return model, ck

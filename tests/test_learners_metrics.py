@@ -1,0 +1,119 @@
+"""Metrics: nMSE, valid prediction time presets, energy drift, and the model-prediction contract."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from learners.metrics import energy_drift, inverse_metrics, nmse, rollout, summarize, valid_prediction_time
+from learners.registry import build_model
+
+EXACT_NMSE = 1e-12  # system identification with the true parameters
+DT = 0.01
+
+
+def _truth():
+    import sim
+
+    return sim.load_system("pendulum2", damping=False).analytic()
+
+
+def test_nmse_is_normalised_per_joint():
+    rng = np.random.default_rng(0)
+    target = rng.normal(size=(1000, 2)) * np.array([1.0, 100.0])
+    pred = target[None] + 0.1 * np.array([1.0, 100.0])  # same relative error on both joints
+    np.testing.assert_allclose(nmse(pred, target), [0.01], rtol=0.05)  # 0.1^2 / var 1 on each joint
+    np.testing.assert_allclose(nmse(target[None], target), [0.0])
+
+
+def test_summarize_ignores_nan_seeds():
+    s = summarize([1.0, 3.0, np.nan])
+    assert s == {"mean": 2.0, "std": 1.0, "per_seed": [1.0, 3.0, None]}
+
+
+def test_vpt_paper_preset_first_crossing():
+    T = 100
+    q_true = np.zeros((1, T + 1, 2))
+    q_pred = np.zeros((2, 1, T + 1, 2))
+    q_pred[0, 0, 40:, 0] = 0.2  # squared error 0.04 > 1e-2 from step 40
+    q_pred[1, 0, :, 0] = 0.09  # squared error 0.0081 < 1e-2: never
+    vpt = valid_prediction_time(q_pred, q_true, DT, "paper")
+    np.testing.assert_allclose(vpt[:, 0], [0.40, (T + 1) * DT])
+
+
+def test_vpt_botev_preset_and_divergence():
+    T = 50
+    q_true = np.ones((1, T + 1, 1))
+    qd_true = np.zeros((1, T + 1, 1))
+    q_pred = np.ones((2, 1, T + 1, 1))
+    q_pred[0, 0, 10:] = 1.06  # |dx| / (|x_hat| + |x|) = 0.06 / 2.06 = 0.029 > 0.025
+    q_pred[1, 0, 20:] = np.nan  # a diverged rollout ends the valid time
+    vpt = valid_prediction_time(q_pred, q_true, DT, "botev", q_pred * 0, qd_true)
+    np.testing.assert_allclose(vpt[:, 0], [0.10, 0.20])
+
+
+def test_energy_drift():
+    e = np.array([[[1.0, 1.1, 0.7, 1.0]]])
+    np.testing.assert_allclose(energy_drift(e), [[0.3]])
+
+
+def test_true_parameters_give_exact_metrics_and_conserved_energy():
+    truth = _truth()
+    model = build_model("sysid", 2, [0, 1])
+    rng = np.random.default_rng(0)
+    q, qd, qdd = (rng.uniform(-2, 2, (200, 2)) for _ in range(3))
+    test = dict(
+        q=q,
+        qd=qd,
+        qdd=qdd,
+        tau=truth.inverse(q, qd, qdd),
+        m=np.einsum("bij,bj->bi", truth.mass_matrix(q), qdd),
+        c=truth.coriolis(q, qd),
+        g=truth.gravity(q),
+    )
+    res = inverse_metrics(model, test)
+    for key in ("tau_nmse", "inertial_nmse", "coriolis_nmse", "gravity_nmse", "state_error"):
+        assert res[key].max() < EXACT_NMSE * 1e3, key  # README constants are rounded to 1e-6
+    ro = rollout(model, q[:2], np.zeros((2, 2)), np.zeros((2, 100, 2)), DT, substeps=2)
+    assert ro["q"].shape == (2, 2, 101, 2) and ro["valid"].all()
+    assert energy_drift(ro["energy"]).max() < 1e-6
+
+
+@pytest.mark.slow
+def test_model_prediction_writes_the_contract(tmp_path):
+    """Tiny budgets, two fast models: the run folder holds metrics.json in the documented layout."""
+    from experiments.model_prediction import quick_preset, run
+
+    preset = quick_preset(seeds=2)
+    preset.epochs = {"character": {"ffnn": 2, "sysid": 1}, "uniform": {"ffnn": 1, "sysid": 1}}
+    preset.uniform_samples, preset.uniform_test_samples = 500, 200
+    preset.substeps_character = preset.substeps_uniform = 1
+    run(tmp_path, preset=preset, models=("ffnn", "sysid"), progress=False, log=lambda *_: None)
+    metrics = json.loads((tmp_path / "metrics.json").read_text())
+    assert set(metrics) == {"character", "uniform"}
+    for ds in metrics.values():
+        assert set(ds) == {"ffnn", "sysid"}
+        for m in ds.values():
+            for key in ("tau_nmse", "inertial_nmse", "coriolis_nmse", "gravity_nmse", "state_error", "vpt_s"):
+                assert set(m[key]) == {"mean", "std", "per_seed"} and len(m[key]["per_seed"]) == 2
+    assert metrics["character"]["sysid"]["tau_nmse"]["mean"] < 1e-8
+    assert metrics["uniform"]["sysid"]["vpt_s"]["mean"] == pytest.approx(8.0, abs=0.05)
+    report = (tmp_path / "report.md").read_text()
+    assert "2.2e-06" in report  # the paper's ffnn character value beside ours
+    assert (tmp_path / "fig_inverse_character.png").stat().st_size > 1000
+
+
+@pytest.mark.parametrize("name", ["delan-structured", "hnn-structured"])
+def test_warp_rollout_agrees_with_torch_rk4(name):
+    import torch
+
+    pytest.importorskip("warp")
+    model = build_model(name, 2, [0, 1], width=16, continuous=[True, True], dtype=torch.float64)
+    rng = np.random.default_rng(0)
+    q0, qd0, tau = rng.normal(size=(2, 2)), np.zeros((2, 2)), 0.1 * rng.normal(size=(2, 20, 2))
+    fast = rollout(model, q0, qd0, tau, 0.02, substeps=2)
+    ref = rollout(model, q0, qd0, tau, 0.02, substeps=2, backend="torch")
+    np.testing.assert_allclose(fast["q"], ref["q"], atol=1e-10)
+    np.testing.assert_allclose(fast["energy"], ref["energy"], atol=1e-10)
