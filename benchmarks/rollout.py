@@ -361,14 +361,16 @@ def _make_impls(names: list[str], notes: list[str], cores: int = 1) -> list[Impl
 
 
 def _time(fn: Callable[[], Any], min_s: float = 0.5, max_reps: int = 5) -> float:
+    """Best wall time of up to max_reps calls (at least one, more while under min_s in total)
+    after a warm-up call: on a shared machine the best repetition is the least disturbed one
+    (e.g. by another framework's background compile threads), for every implementation alike."""
     fn()  # warm-up (compiles)
-    reps, total = 0, 0.0
-    while reps < max_reps and (reps == 0 or total < min_s):
+    times: list[float] = []
+    while len(times) < max_reps and sum(times) < min_s:
         t0 = time.perf_counter()
         fn()
-        total += time.perf_counter() - t0
-        reps += 1
-    return total / reps
+        times.append(time.perf_counter() - t0)
+    return min(times)
 
 
 def run(quick: bool, names: list[str], cores: int) -> dict[str, Any]:

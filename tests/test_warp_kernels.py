@@ -116,6 +116,23 @@ def test_hamiltonian_quantities_match_reference(n: int, act: str, dt: str) -> No
         _close(_T(wm.mass_matrix(c(q))), ref.mass_matrix(q), dtype)
 
 
+@pytest.mark.parametrize(
+    ("depth", "b", "shared"),
+    [(3, 6, True), (1, 6, False), (2, 70, True), (2, 70, False)],
+)
+@pytest.mark.parametrize("dt", ["f32", "f64"])
+def test_launch_paths_match_reference(depth: int, b: int, shared: bool, dt: str) -> None:
+    """Per-layer launches (depth != 2), the fused depth-2 network, and network + dynamics fused
+    (B <= fuse_dynamics_max_states) or not (B = 70) all give the reference forward and inverse."""
+    dtype = torch.float32 if dt == "f32" else torch.float64
+    ref, wm = _pair(_spec(2, "softplus", shared, depth=depth), "lagrangian", dtype)
+    q, qd, tau = _states(2, b, 2, seed=2)
+    c = lambda t: _W(t.to(dtype))  # noqa: E731
+    qdd_ref = ref.forward(q, qd, tau)
+    _close(_T(wm.forward(c(q), c(qd), c(tau))), qdd_ref, dtype)
+    _close(_T(wm.inverse(c(q), c(qd), c(qdd_ref))), tau, dtype)
+
+
 # --------------------------------------------------------------------------- adjoints
 def _autograd(loss: torch.Tensor, inputs: list[torch.Tensor]) -> list[torch.Tensor]:
     got = torch.autograd.grad(loss, inputs, allow_unused=True)

@@ -67,36 +67,52 @@ class _Stepper:
     def _axpy(self, x: wp.array, k: wp.array, h: float, out: wp.array) -> None:
         wp.launch(self.m._k("axpy_kernel"), dim=self.dim, inputs=[x, k, h, out], device=self.m.device)
 
+    def _axpy_pair(
+        self, x: wp.array, kx: wp.array, v: wp.array, kv: wp.array, h: float, *out: wp.array
+    ) -> None:
+        args = [x, kx, v, kv, h, *out]
+        wp.launch(self.m._k("axpy_pair_kernel"), dim=self.dim, inputs=args, device=self.m.device)
+
     def _acc(self, x: wp.array, h: float, y: wp.array) -> None:
         wp.launch(self.m._k("accumulate_kernel"), dim=self.dim, inputs=[x, h, y], device=self.m.device)
 
-    def step(self, x: wp.array, v: wp.array, u: wp.array, h: float, x_out: wp.array, v_out: wp.array) -> None:
-        """One sub-step from (x, v) with torque u; stage states are kept for ``step_vjp``."""
+    def step(
+        self,
+        x: wp.array,
+        v: wp.array,
+        u: wp.array,
+        h: float,
+        x_out: wp.array,
+        v_out: wp.array,
+        keep: bool = True,
+    ) -> None:
+        """One sub-step from (x, v) with torque u; stage states are kept for ``step_vjp``.
+
+        keep=False (a forward-only rollout) runs every stage's network in workspace slot 0, which
+        keeps the working set in cache; ``step_vjp`` then needs a fresh ``step`` first."""
         m, st = self.m, self.stages
+        sl = (0, 1, 2, 3) if keep else (0, 0, 0, 0)
         if self.method == "rk4":
             wp.copy(st[0].x, x)
             wp.copy(st[0].v, v)
             for i, c in enumerate((0.5 * h, 0.5 * h, h)):
-                m.deriv(st[i].x, st[i].v, u, st[i].kx, st[i].kv, slot=i)
-                self._axpy(x, st[i].kx, c, st[i + 1].x)
-                self._axpy(v, st[i].kv, c, st[i + 1].v)
-            m.deriv(st[3].x, st[3].v, u, st[3].kx, st[3].kv, slot=3)
-            kern = m._k("rk4_combine_kernel")
-            wp.launch(kern, dim=self.dim, inputs=[x, st[0].kx, st[1].kx, st[2].kx, st[3].kx, h, x_out])
-            wp.launch(kern, dim=self.dim, inputs=[v, st[0].kv, st[1].kv, st[2].kv, st[3].kv, h, v_out])
+                m.deriv(st[i].x, st[i].v, u, st[i].kx, st[i].kv, slot=sl[i], keep=keep)
+                self._axpy_pair(x, st[i].kx, v, st[i].kv, c, st[i + 1].x, st[i + 1].v)
+            m.deriv(st[3].x, st[3].v, u, st[3].kx, st[3].kv, slot=sl[3], keep=keep)
+            args = [x, *(g.kx for g in st), v, *(g.kv for g in st), h, x_out, v_out]
+            wp.launch(m._k("rk4_combine_pair_kernel"), dim=self.dim, inputs=args, device=m.device)
         elif self.method == "euler":
             wp.copy(st[0].x, x)
             wp.copy(st[0].v, v)
-            m.deriv(x, v, u, st[0].kx, st[0].kv)
-            self._axpy(x, st[0].kx, h, x_out)
-            self._axpy(v, st[0].kv, h, v_out)
+            m.deriv(x, v, u, st[0].kx, st[0].kv, keep=keep)
+            self._axpy_pair(x, st[0].kx, v, st[0].kv, h, x_out, v_out)
         else:  # symplectic Euler: v first, then x with the new v
             wp.copy(st[0].x, x)
             wp.copy(st[0].v, v)
-            m.deriv(x, v, u, st[0].kx, st[0].kv)
+            m.deriv(x, v, u, st[0].kx, st[0].kv, keep=keep)
             self._axpy(v, st[0].kv, h, st[1].v)
             wp.copy(st[1].x, x)
-            m.deriv(x, st[1].v, u, st[1].kx, st[1].kv, slot=1)
+            m.deriv(x, st[1].v, u, st[1].kx, st[1].kv, slot=sl[1], keep=keep)
             self._axpy(x, st[1].kx, h, x_out)
             wp.copy(v_out, st[1].v)
 
@@ -169,10 +185,13 @@ def rollout(
     xa, va, xb, vb = stepper.z(), stepper.z(), stepper.z(), stepper.z()
     for t in range(t_steps):
         u = tau[:, :, t]
+        if substeps == 1:  # straight from one trajectory slice to the next (strided views)
+            stepper.step(xs[:, :, t], vs[:, :, t], u, h, xs[:, :, t + 1], vs[:, :, t + 1], keep=False)
+            continue
         wp.copy(xa, xs[:, :, t])
         wp.copy(va, vs[:, :, t])
         for _ in range(substeps):
-            stepper.step(xa, va, u, h, xb, vb)
+            stepper.step(xa, va, u, h, xb, vb, keep=False)
             xa, xb, va, vb = xb, xa, vb, va
         wp.copy(xs[:, :, t + 1], xa)
         wp.copy(vs[:, :, t + 1], va)

@@ -40,7 +40,8 @@ def check_array(name: str, arr: Any, shape: tuple[int, ...], scalar: Any) -> Non
 class _NetBuffers:
     """One network's buffers. Per layer, in lane blocks (values [S, NB, rows], tangents
     [S, NB, n, rows] of LANES-vectors): pre-activation z, jz; output h, jh; and their adjoints.
-    The head output and its adjoint also per state: head [S, B, rows], jhead [S, B, n, rows]."""
+    The head output and its adjoint also per state: head [S, B, rows (+ 2 n cached diagonal rows
+    for a Cholesky head)], jhead [S, B, n, rows]."""
 
     z: list[wp.array]
     jz: list[wp.array]
@@ -102,6 +103,12 @@ class StructuredModel:
     grads: optional {name: wp.array} of the same shapes; the VJP methods accumulate into them
     (allocated as zeros when omitted; ``zero_grads()`` resets them).
     """
+
+    # Depth-2 shared-trunk DeLaN with at most this many states per seed: network and dynamics in
+    # one launch (saves a launch, ~5 us: control-loop latency); larger batches run the two
+    # launches, which measured ~5-10 % faster at B = 1024 (the per-state dynamics loop vectorises
+    # worse inside the fused kernel).
+    fuse_dynamics_max_states = 64
 
     def __init__(
         self,
@@ -199,7 +206,10 @@ class StructuredModel:
                 rows = [sp.width] * sp.depth + [head_size(sp, net)]
                 layers = [[zb(s, nb, r) if i % 2 == 0 else zb(s, nb, n, r) for r in rows] for i in range(8)]
                 hs = head_size(sp, net)
-                nets[net] = _NetBuffers(*layers, z(s, b, hs), z(s, b, n, hs), z(s, b, hs), z(s, b, n, hs))
+                cache = 2 * n if net != "vnet" else 0  # L_ii and sigmoid rows (see kernels.py)
+                nets[net] = _NetBuffers(
+                    *layers, z(s, b, hs + cache), z(s, b, n, hs), z(s, b, hs), z(s, b, n, hs)
+                )
             self._ws[(n_states, slot)] = Workspace(
                 n_blocks=nb,
                 x=zb(s, nb, sp.n_in),
@@ -254,11 +264,20 @@ class StructuredModel:
         tag = "h" if k == self.spec.depth else str(k)
         return f"{net}_w{tag}", f"{net}_b{tag}"
 
-    def eval_network(self, q: wp.array, slot: int = 0) -> Workspace:
-        """Run features and every layer at q [S, B, n]; the head outputs land in the workspace."""
+    def eval_network(self, q: wp.array, slot: int = 0, keep: bool = True) -> Workspace:
+        """Run features and every layer at q [S, B, n]; the head outputs land in the workspace.
+
+        Depth 2 (the default) runs one fused launch per network (``mlp2_blk_fwd_kernel``), other
+        depths one launch per layer; both leave the same buffers for the adjoint. keep=False (a
+        pass no adjoint will reuse; CPU): the fused launch keeps only the head outputs, running
+        every lane block through one cache-resident block of the layer buffers."""
         b = self.check_state("q", q)
         ws = self.workspace(b, slot)
         s, nb = self.n_seeds, ws.n_blocks
+        if self.spec.depth == 2:  # one fused launch per network
+            for net in net_names(self.spec):
+                self._launch("mlp2_blk_fwd_kernel", (s, nb), self._mlp2_args(net, q, ws, keep))
+            return ws
         self._launch("features_blk_fwd_kernel", (s, nb), [q, self._sincos, self._ones, ws.x, ws.jx])
         for net in net_names(self.spec):
             buf = ws.nets[net]
@@ -267,24 +286,51 @@ class StructuredModel:
                 wname, bname = self._layer_params(net, k)
                 args = [self.params[wname], self.params[bname], self._ones, h, jh, act]
                 args += [buf.z[k], buf.jz[k], buf.h[k], buf.jh[k]]
-                groups = (buf.z[k].shape[2] + K.ROWS_PER_THREAD - 1) // K.ROWS_PER_THREAD
+                groups = (self.params[wname].shape[1] + K.FWD_ROWS - 1) // K.FWD_ROWS
                 self._launch("dense_blk_fwd_kernel", (s, nb, groups), args)
-            self._launch("unpack_blk_kernel", (s, b), [buf.h[-1], buf.jh[-1], buf.head, buf.jhead])
+            n_diag = 0 if net == "vnet" else self.n_dof
+            args = [buf.h[-1], buf.jh[-1], self._hyper, n_diag, buf.head, buf.jhead]
+            self._launch("unpack_blk_kernel", (s, b), args)
         return ws
 
+    def _fused(self, n_states: int) -> bool:
+        """Whether network and Lagrangian dynamics run as one launch (fuse_dynamics_max_states)."""
+        sp = self.spec
+        return n_states <= self.fuse_dynamics_max_states and sp.depth == 2 and sp.shared_trunk
+
+    def _tmp(self, ws: Workspace) -> list[wp.array]:
+        """Three [S, B, n] scratch outputs of the workspace (the unused parts of the inverse)."""
+        while len(ws.tmp) < 3:
+            ws.tmp.append(wp.zeros_like(ws.zeros))
+        return ws.tmp[:3]
+
+    def _mlp2_args(self, net: str, q: wp.array, ws: Workspace, keep: bool) -> list[Any]:
+        """Arguments of mlp2_blk_fwd_kernel (the leading ones of mlp2_lag_forward_kernel)."""
+        buf = ws.nets[net]
+        n_diag = 0 if net == "vnet" else self.n_dof
+        keep_blocks = int(keep or not self.device.is_cpu)
+        args = [q, self._sincos, self._ones, self._hyper, n_diag, self._act, keep_blocks]
+        args += [self.params[f"{net}_{p}"] for p in ("w0", "b0", "w1", "b1", "wh", "bh")]
+        args += [ws.x, ws.jx]
+        for k in range(3):
+            args += [buf.z[k], buf.jz[k], buf.h[k], buf.jh[k]]
+        return [*args, buf.head, buf.jhead]
+
     def _zero_adjoints(self, ws: Workspace) -> None:
+        """Zero the accumulated adjoints (features: both networks add; heads: the dynamics
+        adjoints add); the hidden-layer adjoints are overwritten by dense_blk_bwd_input_kernel."""
         ws.adj_x.zero_()
         ws.adj_jx.zero_()
         for buf in ws.nets.values():
-            for a in [*buf.adj_h, *buf.adj_jh, buf.adj_head, buf.adj_jhead]:
-                a.zero_()
+            buf.adj_head.zero_()
+            buf.adj_jhead.zero_()
 
     def _network_vjp(self, q: wp.array, ws: Workspace, adj_q: wp.array) -> None:
         """Back-propagate the head adjoints in ws through the layers; adj_q += d/dq, grads += d/dW."""
         s, nb = self.n_seeds, ws.n_blocks
         for net in net_names(self.spec):
             buf = ws.nets[net]
-            rows = buf.head.shape[2]
+            rows = buf.adj_head.shape[2]
             args = [buf.adj_head, buf.adj_jhead, self._ones, buf.adj_z[-1], buf.adj_jz[-1]]
             self._launch("pack_blk_kernel", (s, nb, rows), args)  # identity head: adj_z = adj_h
             for k in range(self.spec.depth, -1, -1):
@@ -296,10 +342,12 @@ class StructuredModel:
                 if k < self.spec.depth:
                     args = [buf.z[k], buf.jz[k], act, buf.adj_h[k], buf.adj_jh[k], adj_z, adj_jz]
                     self._launch("act_blk_bwd_kernel", (s, nb, w.shape[1]), args)
-                args = [h, jh, self._ones, adj_z, adj_jz, self.grads[wname], self.grads[bname]]
-                self._launch("dense_blk_bwd_weights_kernel", (s, w.shape[1], w.shape[2]), args)
+                args = [h, jh, self._ones, adj_z, adj_jz, K.WGRAD_CHUNK, self.grads[wname], self.grads[bname]]
                 groups = (w.shape[2] + K.ROWS_PER_THREAD - 1) // K.ROWS_PER_THREAD
-                args = [w, adj_z, adj_jz, adj_h, adj_jh]
+                ogroups = (w.shape[1] + K.ROWS_PER_THREAD - 1) // K.ROWS_PER_THREAD
+                chunks = (nb + K.WGRAD_CHUNK - 1) // K.WGRAD_CHUNK
+                self._launch("dense_blk_bwd_weights_kernel", (s, chunks, ogroups, groups), args)
+                args = [w, adj_z, adj_jz, int(k == 0), adj_h, adj_jh]  # adj_x: both nets add
                 self._launch("dense_blk_bwd_input_kernel", (s, nb, groups), args)
         self._launch("features_blk_bwd_kernel", (s, nb), [q, self._sincos, ws.adj_x, ws.adj_jx, adj_q])
 
@@ -316,7 +364,7 @@ class StructuredModel:
         M is H (Lagrangian, v = qd) or H^-1 (Hamiltonian, v = p)."""
         b = self.check_state("q", q)
         self.check_state("v", v, b)
-        ws = self.eval_network(q)
+        ws = self.eval_network(q, keep=False)
         lz, _, vz, _, v_row = self._heads(ws)
         s, n = self.n_seeds, self.n_dof
         m = wp.zeros((s, b, n, n), dtype=self.scalar, device=self.device)
@@ -345,7 +393,7 @@ class StructuredModel:
         b = self.check_state("q", q)
         self.check_state("qd", qd, b)
         self.check_state("qdd", qdd, b)
-        ws = self.eval_network(q)
+        ws = self.eval_network(q, keep=False)
         lz, ljz, _, vjz, v_row = self._heads(ws)
         outs = [self._out(None, self.n_seeds, b, self.n_dof) for _ in range(4)]
         self._launch(
@@ -365,12 +413,17 @@ class StructuredModel:
         self.check_state("v", v, b)
         self.check_state("a", a, b)
         tau_out = self._out(tau_out, self.n_seeds, b, self.n_dof)
-        ws = self.eval_network(q)
-        lz, ljz, _, vjz, v_row = self._heads(ws)
         s = self.n_seeds
+        if self.kind == "lagrangian" and self._fused(b):
+            ws = self.workspace(b)
+            args = self._mlp2_args("trunk", q, ws, False)
+            args += [self.spec.n_chol, v, a, ws.ld, ws.vec, *self._tmp(ws), tau_out]
+            self._launch("mlp2_lag_decomposition_kernel", (s, ws.n_blocks), args)
+            return tau_out
+        ws = self.eval_network(q, keep=False)
+        lz, ljz, _, vjz, v_row = self._heads(ws)
         if self.kind == "lagrangian":
-            tmp = [self._out(None, s, b, self.n_dof) for _ in range(3)]
-            args = [lz, ljz, vjz, v_row, self._hyper, v, a, ws.ld, ws.vec, *tmp, tau_out]
+            args = [lz, ljz, vjz, v_row, self._hyper, v, a, ws.ld, ws.vec, *self._tmp(ws), tau_out]
             self._launch("lag_decomposition_kernel", (s, b), args)
         else:  # tau = pdot - pdot_free(tau = 0)
             qdot = self._out(None, s, b, self.n_dof)
@@ -381,17 +434,32 @@ class StructuredModel:
         return tau_out
 
     def deriv(
-        self, x: wp.array, v: wp.array, tau: wp.array, dx_out: wp.array, dv_out: wp.array, slot: int = 0
+        self,
+        x: wp.array,
+        v: wp.array,
+        tau: wp.array,
+        dx_out: wp.array,
+        dv_out: wp.array,
+        slot: int = 0,
+        keep: bool = True,
     ) -> None:
         """State derivative: (qd, qdd) for the Lagrangian, (qdot, pdot) for the Hamiltonian.
 
-        The network pass stays in workspace ``slot`` for a following ``deriv_vjp(reuse=True)``."""
+        The network pass stays in workspace ``slot`` for a following ``deriv_vjp(reuse=True)``
+        (unless keep=False: see ``eval_network``)."""
         b = self.check_state("x", x)
         self.check_state("v", v, b)
         self.check_state("tau", tau, b)
-        ws = self.eval_network(x, slot)
-        lz, ljz, _, vjz, v_row = self._heads(ws)
         s = self.n_seeds
+        if self.kind == "lagrangian" and self._fused(b):
+            wp.copy(dx_out, v)  # network and dynamics in one launch
+            ws = self.workspace(b, slot)
+            args = self._mlp2_args("trunk", x, ws, keep)
+            args += [self.spec.n_chol, v, tau, ws.ld, ws.ch, ws.vec, dv_out]
+            self._launch("mlp2_lag_forward_kernel", (s, ws.n_blocks), args)
+            return
+        ws = self.eval_network(x, slot, keep)
+        lz, ljz, _, vjz, v_row = self._heads(ws)
         if self.kind == "lagrangian":
             wp.copy(dx_out, v)
             args = [lz, ljz, vjz, v_row, self._hyper, v, tau, ws.ld, ws.ch, ws.vec, dv_out]
@@ -405,7 +473,7 @@ class StructuredModel:
         b = self.check_state("x", x)
         dx = self._out(None, self.n_seeds, b, self.n_dof)
         dv = self._out(None, self.n_seeds, b, self.n_dof)
-        self.deriv(x, v, tau, dx, dv)
+        self.deriv(x, v, tau, dx, dv, keep=False)
         return dv if self.kind == "lagrangian" else (dx, dv)
 
     # ------------------------------------------------------------------ adjoints
