@@ -18,11 +18,12 @@ import numpy as np
 import warp as wp
 
 from warp_kernels import kernels as K
+from warp_kernels import network_kernels as NK
 from warp_kernels.errors import KernelShapeError
 from warp_kernels.spec import MLPSpec, head_size, net_names, param_shapes
 
 KINDS = ("lagrangian", "hamiltonian")
-_ACT_CODE = {"softplus": K.ACT_SOFTPLUS, "tanh": K.ACT_TANH}
+_ACT_CODE = {"softplus": NK.ACT_SOFTPLUS, "tanh": NK.ACT_TANH}
 _SCALARS = {np.dtype(np.float32): wp.float32, np.dtype(np.float64): wp.float64}
 
 
@@ -145,7 +146,7 @@ class StructuredModel:
         self._hyper = wp.array(np.array([spec.alpha, spec.eps]), dtype=self.scalar, device=self.device)
         self._act = _ACT_CODE[spec.activation]
         self._vec = K.lane_vector(self.scalar)
-        ones = np.ones((1, K.LANES), dtype=np.float32 if self.scalar == wp.float32 else np.float64)
+        ones = np.ones((1, NK.LANES), dtype=np.float32 if self.scalar == wp.float32 else np.float64)
         self._ones = wp.array(ones, dtype=self._vec, device=self.device)
         self._ws: dict[tuple[int, int], Workspace] = {}
         self._recording: list[tuple[Any, list[Any]]] | None = None
@@ -193,7 +194,7 @@ class StructuredModel:
         rollout keeps one per RK4 stage so the adjoint can reuse the stage's network pass)."""
         if (n_states, slot) not in self._ws:
             s, b, n, sp = self.n_seeds, n_states, self.n_dof, self.spec
-            nb = (b + K.LANES - 1) // K.LANES
+            nb = (b + NK.LANES - 1) // NK.LANES
 
             def z(*shape: int) -> wp.array:
                 return wp.zeros(shape, dtype=self.scalar, device=self.device)
@@ -254,7 +255,7 @@ class StructuredModel:
 
     def _layer_io(self, net: str, ws: Workspace, k: int) -> tuple[wp.array, wp.array, int]:
         """(input h, input jh, this layer's activation) of layer k (k = depth is the head)."""
-        act = K.ACT_IDENTITY if k == self.spec.depth else self._act
+        act = NK.ACT_IDENTITY if k == self.spec.depth else self._act
         if k == 0:
             return ws.x, ws.jx, act
         buf = ws.nets[net]
@@ -286,7 +287,7 @@ class StructuredModel:
                 wname, bname = self._layer_params(net, k)
                 args = [self.params[wname], self.params[bname], self._ones, h, jh, act]
                 args += [buf.z[k], buf.jz[k], buf.h[k], buf.jh[k]]
-                groups = (self.params[wname].shape[1] + K.FWD_ROWS - 1) // K.FWD_ROWS
+                groups = (self.params[wname].shape[1] + NK.FWD_ROWS - 1) // NK.FWD_ROWS
                 self._launch("dense_blk_fwd_kernel", (s, nb, groups), args)
             n_diag = 0 if net == "vnet" else self.n_dof
             args = [buf.h[-1], buf.jh[-1], self._hyper, n_diag, buf.head, buf.jhead]
@@ -342,10 +343,11 @@ class StructuredModel:
                 if k < self.spec.depth:
                     args = [buf.z[k], buf.jz[k], act, buf.adj_h[k], buf.adj_jh[k], adj_z, adj_jz]
                     self._launch("act_blk_bwd_kernel", (s, nb, w.shape[1]), args)
-                args = [h, jh, self._ones, adj_z, adj_jz, K.WGRAD_CHUNK, self.grads[wname], self.grads[bname]]
-                groups = (w.shape[2] + K.ROWS_PER_THREAD - 1) // K.ROWS_PER_THREAD
-                ogroups = (w.shape[1] + K.ROWS_PER_THREAD - 1) // K.ROWS_PER_THREAD
-                chunks = (nb + K.WGRAD_CHUNK - 1) // K.WGRAD_CHUNK
+                grads = [self.grads[wname], self.grads[bname]]
+                args = [h, jh, self._ones, adj_z, adj_jz, NK.WGRAD_CHUNK, *grads]
+                groups = (w.shape[2] + NK.ROWS_PER_THREAD - 1) // NK.ROWS_PER_THREAD
+                ogroups = (w.shape[1] + NK.ROWS_PER_THREAD - 1) // NK.ROWS_PER_THREAD
+                chunks = (nb + NK.WGRAD_CHUNK - 1) // NK.WGRAD_CHUNK
                 self._launch("dense_blk_bwd_weights_kernel", (s, chunks, ogroups, groups), args)
                 args = [w, adj_z, adj_jz, int(k == 0), adj_h, adj_jh]  # adj_x: both nets add
                 self._launch("dense_blk_bwd_input_kernel", (s, nb, groups), args)

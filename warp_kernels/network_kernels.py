@@ -1,0 +1,746 @@
+"""Warp kernels of the networks of the structured DeLaN / HNN models: features, dense layers with
+their forward-mode tangents, the fused depth-2 network, and their hand-written adjoints.
+
+The dynamics kernels that consume these outputs live in :mod:`warp_kernels.kernels`; both files use
+the same module options (``enable_backward`` off, :data:`CPU_FLAGS`). Layout and conventions are
+described in :mod:`warp_kernels.kernels`.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import warp as wp
+
+from warp_kernels.fastmath import sigmoid_fast, softplus_fast, softplus_slope, tanh_fast
+
+# CPU compile flags: Warp's defaults (host features, raised inlining thresholds) minus its
+# ``-slp-recursion-max-depth=4`` cap (with LLVM's default depth, rollouts measured ~20 % faster
+# end to end and the training step ~10 % slower: the 4 x 4 weight-gradient tile vectorises
+# worse), plus: contract a * b + c into FMAs across Warp's operator calls (off by
+# default), and let LLVM use 512-bit vectors (it prefers 256 otherwise): a 16-lane float32 block
+# is then one AVX-512 register. Part of the module hash, so changing them recompiles.
+CPU_FLAGS = (
+    "-march=native -mllvm=-inline-threshold=9000 -mllvm=-inline-cold-callsite-threshold=3000"
+    " -ffp-contract=fast -mprefer-vector-width=512"
+)
+wp.set_module_options({"enable_backward": False, "cpu_compiler_flags": CPU_FLAGS})
+
+ACT_IDENTITY = 0
+ACT_SOFTPLUS = 1
+ACT_TANH = 2
+ROWS_PER_THREAD = 4  # rows per thread in dense_blk_bwd_input/weights kernels (hard-coded there)
+FWD_ROWS = 8  # output rows per thread in dense_blk_fwd_kernel (hard-coded there)
+WGRAD_CHUNK = 8  # lane blocks per thread in dense_blk_bwd_weights_kernel (128 states)
+LANES = 16  # states per lane vector in the network kernels (AVX-512: 16 float32)
+
+
+# ----------------------------------------------------------------------------- scalar helpers
+@wp.func
+def _softplus(x: Any):
+    return softplus_fast(x)
+
+
+@wp.func
+def _sigmoid(x: Any):
+    return sigmoid_fast(x)
+
+
+# ----------------------------------------------------------------------------- lane-vector helpers
+@wp.func
+def _act_slope_vec(z: Any, kind: int):
+    """(act(z), act'(z)) lane-wise; the branch on kind is hoisted out of the lane loop and the
+    float32 maths is branch-free (``fastmath``), so the loop vectorises across the lanes."""
+    h = z
+    d = z
+    one = z.dtype(1.0)
+    if kind == 1:
+        for lane in range(wp.static(LANES)):
+            a, da = softplus_slope(z[lane])
+            h[lane] = a
+            d[lane] = da
+    elif kind == 2:
+        for lane in range(wp.static(LANES)):
+            t = tanh_fast(z[lane])
+            h[lane] = t
+            d[lane] = one - t * t
+    else:
+        for lane in range(wp.static(LANES)):
+            d[lane] = one
+    return h, d
+
+
+@wp.func
+def _slope_curv_vec(z: Any, kind: int):
+    """(act'(z), act''(z)) lane-wise (see _act_slope_vec)."""
+    d = z
+    c = z
+    one = z.dtype(1.0)
+    if kind == 1:
+        for lane in range(wp.static(LANES)):
+            _, r = softplus_slope(z[lane])
+            d[lane] = r
+            c[lane] = r * (one - r)
+    elif kind == 2:
+        for lane in range(wp.static(LANES)):
+            t = tanh_fast(z[lane])
+            dt = one - t * t
+            d[lane] = dt
+            c[lane] = z.dtype(-2.0) * t * dt
+    else:
+        for lane in range(wp.static(LANES)):
+            d[lane] = one
+            c[lane] = z.dtype(0.0)
+    return d, c
+
+
+# ----------------------------------------------------------------------------- features
+@wp.func
+def _features_block(
+    s: int,
+    blk: int,
+    wb: int,
+    q_in: wp.array3d(dtype=Any),
+    sincos_in: wp.array(dtype=wp.int32),
+    ones_blk_in: wp.array(dtype=Any),
+    x_blk_out: wp.array3d(dtype=Any),
+    jx_blk_out: wp.array4d(dtype=Any),
+):
+    """Features of lane block blk of seed s (see features_blk_fwd_kernel), written to block wb."""
+    n = q_in.shape[2]
+    nb = q_in.shape[1]
+    one = ones_blk_in[0]
+    zero = one * q_in.dtype(0.0)
+    f = int(0)  # noqa: UP018 (a typed, mutable Warp loop variable)
+    for j in range(n):
+        qv = zero
+        for lane in range(wp.static(LANES)):
+            b = blk * LANES + lane
+            if b < nb:
+                qv[lane] = q_in[s, b, j]
+        for k in range(n):
+            jx_blk_out[s, wb, k, f] = zero
+        if sincos_in[j] != 0:
+            sv = zero
+            cv = zero
+            for lane in range(wp.static(LANES)):
+                sv[lane] = wp.sin(qv[lane])
+                cv[lane] = wp.cos(qv[lane])
+            for k in range(n):
+                jx_blk_out[s, wb, k, f + 1] = zero
+            x_blk_out[s, wb, f] = sv
+            x_blk_out[s, wb, f + 1] = cv
+            jx_blk_out[s, wb, j, f] = cv
+            jx_blk_out[s, wb, j, f + 1] = -sv
+            f = f + 2
+        else:
+            x_blk_out[s, wb, f] = qv
+            jx_blk_out[s, wb, j, f] = one
+            f = f + 1
+
+
+@wp.kernel
+def features_blk_fwd_kernel(
+    q_in: wp.array3d(dtype=Any),
+    sincos_in: wp.array(dtype=wp.int32),
+    ones_blk_in: wp.array(dtype=Any),
+    x_blk_out: wp.array3d(dtype=Any),
+    jx_blk_out: wp.array4d(dtype=Any),
+):
+    """x(q) [S, NB, n_in] and dx/dq [S, NB, n, n_in] in lane blocks; thread per (s, block)."""
+    s, blk = wp.tid()
+    _features_block(s, blk, blk, q_in, sincos_in, ones_blk_in, x_blk_out, jx_blk_out)
+
+
+@wp.kernel
+def features_blk_bwd_kernel(
+    q_in: wp.array3d(dtype=Any),
+    sincos_in: wp.array(dtype=wp.int32),
+    adj_x_blk_in: wp.array3d(dtype=Any),
+    adj_jx_blk_in: wp.array4d(dtype=Any),
+    adj_q_out: wp.array3d(dtype=Any),
+):
+    """Adjoint of features_blk_fwd_kernel: adj_q += adj_x . dx/dq + adj_jx . d(dx/dq)/dq."""
+    s, blk = wp.tid()
+    n = q_in.shape[2]
+    nb = q_in.shape[1]
+    for lane in range(wp.static(LANES)):
+        b = blk * LANES + lane
+        if b < nb:
+            f = int(0)  # noqa: UP018
+            for j in range(n):
+                qj = q_in[s, b, j]
+                if sincos_in[j] != 0:
+                    sj = wp.sin(qj)
+                    cj = wp.cos(qj)
+                    adj = adj_x_blk_in[s, blk, f][lane] * cj - adj_x_blk_in[s, blk, f + 1][lane] * sj
+                    adj = (
+                        adj
+                        - adj_jx_blk_in[s, blk, j, f][lane] * sj
+                        - adj_jx_blk_in[s, blk, j, f + 1][lane] * cj
+                    )
+                    adj_q_out[s, b, j] = adj_q_out[s, b, j] + adj
+                    f = f + 2
+                else:
+                    adj_q_out[s, b, j] = adj_q_out[s, b, j] + adj_x_blk_in[s, blk, f][lane]
+                    f = f + 1
+
+
+# ----------------------------------------------------------------------------- dense layers
+@wp.func
+def _store_value(
+    o: int,
+    z: Any,
+    act_out: int,
+    s: int,
+    blk: int,
+    rows: int,
+    z_blk_out: wp.array3d(dtype=Any),
+    h_blk_out: wp.array3d(dtype=Any),
+):
+    """Store z and act(z) of row o (if o < rows); returns act'(z) for the tangents."""
+    h, da = _act_slope_vec(z, act_out)
+    if o < rows:
+        z_blk_out[s, blk, o] = z
+        h_blk_out[s, blk, o] = h
+    return da
+
+
+@wp.func
+def _store_tangent(
+    o: int,
+    da: Any,
+    jz_k: Any,
+    k: int,
+    s: int,
+    blk: int,
+    rows: int,
+    jz_blk_out: wp.array4d(dtype=Any),
+    jh_blk_out: wp.array4d(dtype=Any),
+):
+    """Store tangent k of row o (if o < rows): jz and act'(z) jz."""
+    if o < rows:
+        jz_blk_out[s, blk, k, o] = jz_k
+        jh_blk_out[s, blk, k, o] = wp.cw_mul(da, jz_k)
+
+
+@wp.func
+def _dense_group(
+    s: int,
+    blk: int,
+    og: int,
+    w_in: wp.array3d(dtype=Any),
+    b_in: wp.array2d(dtype=Any),
+    ones_blk_in: wp.array(dtype=Any),
+    h_blk_in: wp.array3d(dtype=Any),
+    jh_blk_in: wp.array4d(dtype=Any),
+    act_out: int,
+    z_blk_out: wp.array3d(dtype=Any),
+    jz_blk_out: wp.array4d(dtype=Any),
+    h_blk_out: wp.array3d(dtype=Any),
+    jh_blk_out: wp.array4d(dtype=Any),
+):
+    """Output rows 8 og .. 8 og + 7 of one dense layer for lane block blk of seed s."""
+    rows = w_in.shape[1]
+    n_in = w_in.shape[2]
+    n = jh_blk_in.shape[2]
+    o0 = og * 8
+    o1 = wp.min(o0 + 1, rows - 1)
+    o2 = wp.min(o0 + 2, rows - 1)
+    o3 = wp.min(o0 + 3, rows - 1)
+    o4 = wp.min(o0 + 4, rows - 1)
+    o5 = wp.min(o0 + 5, rows - 1)
+    o6 = wp.min(o0 + 6, rows - 1)
+    o7 = wp.min(o0 + 7, rows - 1)
+    one = ones_blk_in[0]
+    z0 = b_in[s, o0] * one
+    z1 = b_in[s, o1] * one
+    z2 = b_in[s, o2] * one
+    z3 = b_in[s, o3] * one
+    z4 = b_in[s, o4] * one
+    z5 = b_in[s, o5] * one
+    z6 = b_in[s, o6] * one
+    z7 = b_in[s, o7] * one
+    for i in range(n_in):
+        hv = h_blk_in[s, blk, i]
+        z0 = z0 + w_in[s, o0, i] * hv
+        z1 = z1 + w_in[s, o1, i] * hv
+        z2 = z2 + w_in[s, o2, i] * hv
+        z3 = z3 + w_in[s, o3, i] * hv
+        z4 = z4 + w_in[s, o4, i] * hv
+        z5 = z5 + w_in[s, o5, i] * hv
+        z6 = z6 + w_in[s, o6, i] * hv
+        z7 = z7 + w_in[s, o7, i] * hv
+    d0 = _store_value(o0, z0, act_out, s, blk, rows, z_blk_out, h_blk_out)
+    d1 = _store_value(o0 + 1, z1, act_out, s, blk, rows, z_blk_out, h_blk_out)
+    d2 = _store_value(o0 + 2, z2, act_out, s, blk, rows, z_blk_out, h_blk_out)
+    d3 = _store_value(o0 + 3, z3, act_out, s, blk, rows, z_blk_out, h_blk_out)
+    d4 = _store_value(o0 + 4, z4, act_out, s, blk, rows, z_blk_out, h_blk_out)
+    d5 = _store_value(o0 + 5, z5, act_out, s, blk, rows, z_blk_out, h_blk_out)
+    d6 = _store_value(o0 + 6, z6, act_out, s, blk, rows, z_blk_out, h_blk_out)
+    d7 = _store_value(o0 + 7, z7, act_out, s, blk, rows, z_blk_out, h_blk_out)
+    for k in range(n):
+        a0 = wp.cw_mul(one, one) * w_in.dtype(0.0)
+        a1 = wp.cw_mul(one, one) * w_in.dtype(0.0)
+        a2 = wp.cw_mul(one, one) * w_in.dtype(0.0)
+        a3 = wp.cw_mul(one, one) * w_in.dtype(0.0)
+        a4 = wp.cw_mul(one, one) * w_in.dtype(0.0)
+        a5 = wp.cw_mul(one, one) * w_in.dtype(0.0)
+        a6 = wp.cw_mul(one, one) * w_in.dtype(0.0)
+        a7 = wp.cw_mul(one, one) * w_in.dtype(0.0)
+        for i in range(n_in):
+            jv = jh_blk_in[s, blk, k, i]
+            a0 = a0 + w_in[s, o0, i] * jv
+            a1 = a1 + w_in[s, o1, i] * jv
+            a2 = a2 + w_in[s, o2, i] * jv
+            a3 = a3 + w_in[s, o3, i] * jv
+            a4 = a4 + w_in[s, o4, i] * jv
+            a5 = a5 + w_in[s, o5, i] * jv
+            a6 = a6 + w_in[s, o6, i] * jv
+            a7 = a7 + w_in[s, o7, i] * jv
+        _store_tangent(o0, d0, a0, k, s, blk, rows, jz_blk_out, jh_blk_out)
+        _store_tangent(o0 + 1, d1, a1, k, s, blk, rows, jz_blk_out, jh_blk_out)
+        _store_tangent(o0 + 2, d2, a2, k, s, blk, rows, jz_blk_out, jh_blk_out)
+        _store_tangent(o0 + 3, d3, a3, k, s, blk, rows, jz_blk_out, jh_blk_out)
+        _store_tangent(o0 + 4, d4, a4, k, s, blk, rows, jz_blk_out, jh_blk_out)
+        _store_tangent(o0 + 5, d5, a5, k, s, blk, rows, jz_blk_out, jh_blk_out)
+        _store_tangent(o0 + 6, d6, a6, k, s, blk, rows, jz_blk_out, jh_blk_out)
+        _store_tangent(o0 + 7, d7, a7, k, s, blk, rows, jz_blk_out, jh_blk_out)
+
+
+@wp.kernel
+def dense_blk_fwd_kernel(
+    w_in: wp.array3d(dtype=Any),
+    b_in: wp.array2d(dtype=Any),
+    ones_blk_in: wp.array(dtype=Any),
+    h_blk_in: wp.array3d(dtype=Any),
+    jh_blk_in: wp.array4d(dtype=Any),
+    act_out: int,
+    z_blk_out: wp.array3d(dtype=Any),
+    jz_blk_out: wp.array4d(dtype=Any),
+    h_blk_out: wp.array3d(dtype=Any),
+    jh_blk_out: wp.array4d(dtype=Any),
+):
+    """z = W h + b, jz = W jh (pre-activation), h' = act(z), jh' = act'(z) jz, for LANES states
+    at once (lane vectors, so the C++ compiler vectorises) and FWD_ROWS = 8 output rows (each
+    loaded input feeds eight FMAs; act and act' once per row); thread per (s, block, group).
+    Rows past the end are clamped to the last row (computed, not stored)."""
+    s, blk, og = wp.tid()
+    _dense_group(
+        s, blk, og, w_in, b_in, ones_blk_in, h_blk_in, jh_blk_in, act_out,
+        z_blk_out, jz_blk_out, h_blk_out, jh_blk_out,
+    )  # fmt: skip
+
+
+@wp.kernel
+def act_blk_bwd_kernel(
+    z_blk_in: wp.array3d(dtype=Any),
+    jz_blk_in: wp.array4d(dtype=Any),
+    act_in: int,
+    adj_h_blk_in: wp.array3d(dtype=Any),
+    adj_jh_blk_in: wp.array4d(dtype=Any),
+    adj_z_blk_out: wp.array3d(dtype=Any),
+    adj_jz_blk_out: wp.array4d(dtype=Any),
+):
+    """Adjoint of (h, jh) = (act(z), act'(z) jz) w.r.t. (z, jz) (overwrites); per (s, block, row)."""
+    s, blk, o = wp.tid()
+    n = jz_blk_in.shape[2]
+    z = z_blk_in[s, blk, o]
+    da, dda = _slope_curv_vec(z, act_in)
+    t = z - z
+    for k in range(n):
+        a = adj_jh_blk_in[s, blk, k, o]
+        t = t + wp.cw_mul(a, jz_blk_in[s, blk, k, o])
+        adj_jz_blk_out[s, blk, k, o] = wp.cw_mul(da, a)
+    adj_z_blk_out[s, blk, o] = wp.cw_mul(da, adj_h_blk_in[s, blk, o]) + wp.cw_mul(dda, t)
+
+
+@wp.kernel
+def dense_blk_bwd_input_kernel(
+    w_in: wp.array3d(dtype=Any),
+    adj_z_blk_in: wp.array3d(dtype=Any),
+    adj_jz_blk_in: wp.array4d(dtype=Any),
+    accumulate: int,
+    adj_h_blk_out: wp.array3d(dtype=Any),
+    adj_jh_blk_out: wp.array4d(dtype=Any),
+):
+    """adj_h (+)= W^T adj_z, adj_jh (+)= W^T adj_jz (accumulate = 0 overwrites, so the buffers
+    need no zeroing), four inputs per thread (s, block, input group)."""
+    s, blk, ig = wp.tid()
+    n_out = w_in.shape[1]
+    n_in = w_in.shape[2]
+    n = adj_jz_blk_in.shape[2]
+    i0 = ig * 4
+    i1 = wp.min(i0 + 1, n_in - 1)
+    i2 = wp.min(i0 + 2, n_in - 1)
+    i3 = wp.min(i0 + 3, n_in - 1)
+    zero = adj_z_blk_in[s, blk, 0] * w_in.dtype(0.0)
+    u0 = zero + zero
+    u1 = zero + zero
+    u2 = zero + zero
+    u3 = zero + zero
+    if accumulate != 0:
+        u0 = adj_h_blk_out[s, blk, i0]
+        u1 = adj_h_blk_out[s, blk, i1]
+        u2 = adj_h_blk_out[s, blk, i2]
+        u3 = adj_h_blk_out[s, blk, i3]
+    for o in range(n_out):
+        a = adj_z_blk_in[s, blk, o]
+        u0 = u0 + w_in[s, o, i0] * a
+        u1 = u1 + w_in[s, o, i1] * a
+        u2 = u2 + w_in[s, o, i2] * a
+        u3 = u3 + w_in[s, o, i3] * a
+    adj_h_blk_out[s, blk, i0] = u0
+    if i0 + 1 < n_in:
+        adj_h_blk_out[s, blk, i1] = u1
+    if i0 + 2 < n_in:
+        adj_h_blk_out[s, blk, i2] = u2
+    if i0 + 3 < n_in:
+        adj_h_blk_out[s, blk, i3] = u3
+    for k in range(n):
+        v0 = zero + zero
+        v1 = zero + zero
+        v2 = zero + zero
+        v3 = zero + zero
+        if accumulate != 0:
+            v0 = adj_jh_blk_out[s, blk, k, i0]
+            v1 = adj_jh_blk_out[s, blk, k, i1]
+            v2 = adj_jh_blk_out[s, blk, k, i2]
+            v3 = adj_jh_blk_out[s, blk, k, i3]
+        for o in range(n_out):
+            a = adj_jz_blk_in[s, blk, k, o]
+            v0 = v0 + w_in[s, o, i0] * a
+            v1 = v1 + w_in[s, o, i1] * a
+            v2 = v2 + w_in[s, o, i2] * a
+            v3 = v3 + w_in[s, o, i3] * a
+        adj_jh_blk_out[s, blk, k, i0] = v0
+        if i0 + 1 < n_in:
+            adj_jh_blk_out[s, blk, k, i1] = v1
+        if i0 + 2 < n_in:
+            adj_jh_blk_out[s, blk, k, i2] = v2
+        if i0 + 3 < n_in:
+            adj_jh_blk_out[s, blk, k, i3] = v3
+
+
+@wp.func
+def _store_weight_adjoints(
+    s: int,
+    o: int,
+    i0: int,
+    one: Any,
+    a0: Any,
+    a1: Any,
+    a2: Any,
+    a3: Any,
+    adj_w_out: wp.array3d(dtype=Any),
+):
+    """adj_W[s, o, i0 .. i0 + 3] += lane sums of a0 .. a3 (rows o >= rows and i >= n_in skipped)."""
+    n_in = adj_w_out.shape[2]
+    if o < adj_w_out.shape[1]:
+        wp.atomic_add(adj_w_out, s, o, i0, wp.dot(a0, one))
+        if i0 + 1 < n_in:
+            wp.atomic_add(adj_w_out, s, o, i0 + 1, wp.dot(a1, one))
+        if i0 + 2 < n_in:
+            wp.atomic_add(adj_w_out, s, o, i0 + 2, wp.dot(a2, one))
+        if i0 + 3 < n_in:
+            wp.atomic_add(adj_w_out, s, o, i0 + 3, wp.dot(a3, one))
+
+
+@wp.kernel
+def dense_blk_bwd_weights_kernel(
+    h_blk_in: wp.array3d(dtype=Any),
+    jh_blk_in: wp.array4d(dtype=Any),
+    ones_blk_in: wp.array(dtype=Any),
+    adj_z_blk_in: wp.array3d(dtype=Any),
+    adj_jz_blk_in: wp.array4d(dtype=Any),
+    chunk_blocks: int,
+    adj_w_out: wp.array3d(dtype=Any),
+    adj_b_out: wp.array2d(dtype=Any),
+):
+    """adj_W += sum_b adj_z h^T + adj_jz jh^T, adj_b += sum_b adj_z, for a 4 x 4 tile of W (each
+    loaded lane vector feeds four FMAs) over one chunk of chunk_blocks lane blocks (the chunk's
+    activations stay in cache for all tiles); thread per (s, chunk, output group, input group),
+    partial sums added atomically. Padding lanes carry zero adjoints, so they add nothing."""
+    s, chunk, og, ig = wp.tid()
+    rows = adj_w_out.shape[1]
+    n_in = adj_w_out.shape[2]
+    nblk = h_blk_in.shape[1]
+    n = jh_blk_in.shape[2]
+    o0 = og * 4
+    o1 = wp.min(o0 + 1, rows - 1)
+    o2 = wp.min(o0 + 2, rows - 1)
+    o3 = wp.min(o0 + 3, rows - 1)
+    i0 = ig * 4
+    i1 = wp.min(i0 + 1, n_in - 1)
+    i2 = wp.min(i0 + 2, n_in - 1)
+    i3 = wp.min(i0 + 3, n_in - 1)
+    one = ones_blk_in[0]
+    zero = one * adj_w_out.dtype(0.0)
+    c00 = wp.cw_mul(zero, one)
+    c01 = wp.cw_mul(zero, one)
+    c02 = wp.cw_mul(zero, one)
+    c03 = wp.cw_mul(zero, one)
+    c10 = wp.cw_mul(zero, one)
+    c11 = wp.cw_mul(zero, one)
+    c12 = wp.cw_mul(zero, one)
+    c13 = wp.cw_mul(zero, one)
+    c20 = wp.cw_mul(zero, one)
+    c21 = wp.cw_mul(zero, one)
+    c22 = wp.cw_mul(zero, one)
+    c23 = wp.cw_mul(zero, one)
+    c30 = wp.cw_mul(zero, one)
+    c31 = wp.cw_mul(zero, one)
+    c32 = wp.cw_mul(zero, one)
+    c33 = wp.cw_mul(zero, one)
+    b0 = wp.cw_mul(zero, one)
+    b1 = wp.cw_mul(zero, one)
+    b2 = wp.cw_mul(zero, one)
+    b3 = wp.cw_mul(zero, one)
+    blk0 = chunk * chunk_blocks
+    blk1 = wp.min(blk0 + chunk_blocks, nblk)
+    for blk in range(blk0, blk1):  # values: adj_z h^T
+        a0 = adj_z_blk_in[s, blk, o0]
+        a1 = adj_z_blk_in[s, blk, o1]
+        a2 = adj_z_blk_in[s, blk, o2]
+        a3 = adj_z_blk_in[s, blk, o3]
+        x0 = h_blk_in[s, blk, i0]
+        x1 = h_blk_in[s, blk, i1]
+        x2 = h_blk_in[s, blk, i2]
+        x3 = h_blk_in[s, blk, i3]
+        c00 = c00 + wp.cw_mul(a0, x0)
+        c01 = c01 + wp.cw_mul(a0, x1)
+        c02 = c02 + wp.cw_mul(a0, x2)
+        c03 = c03 + wp.cw_mul(a0, x3)
+        c10 = c10 + wp.cw_mul(a1, x0)
+        c11 = c11 + wp.cw_mul(a1, x1)
+        c12 = c12 + wp.cw_mul(a1, x2)
+        c13 = c13 + wp.cw_mul(a1, x3)
+        c20 = c20 + wp.cw_mul(a2, x0)
+        c21 = c21 + wp.cw_mul(a2, x1)
+        c22 = c22 + wp.cw_mul(a2, x2)
+        c23 = c23 + wp.cw_mul(a2, x3)
+        c30 = c30 + wp.cw_mul(a3, x0)
+        c31 = c31 + wp.cw_mul(a3, x1)
+        c32 = c32 + wp.cw_mul(a3, x2)
+        c33 = c33 + wp.cw_mul(a3, x3)
+    for blk in range(blk0, blk1):  # tangents: adj_jz jh^T
+        for k in range(n):
+            a0 = adj_jz_blk_in[s, blk, k, o0]
+            a1 = adj_jz_blk_in[s, blk, k, o1]
+            a2 = adj_jz_blk_in[s, blk, k, o2]
+            a3 = adj_jz_blk_in[s, blk, k, o3]
+            x0 = jh_blk_in[s, blk, k, i0]
+            x1 = jh_blk_in[s, blk, k, i1]
+            x2 = jh_blk_in[s, blk, k, i2]
+            x3 = jh_blk_in[s, blk, k, i3]
+            c00 = c00 + wp.cw_mul(a0, x0)
+            c01 = c01 + wp.cw_mul(a0, x1)
+            c02 = c02 + wp.cw_mul(a0, x2)
+            c03 = c03 + wp.cw_mul(a0, x3)
+            c10 = c10 + wp.cw_mul(a1, x0)
+            c11 = c11 + wp.cw_mul(a1, x1)
+            c12 = c12 + wp.cw_mul(a1, x2)
+            c13 = c13 + wp.cw_mul(a1, x3)
+            c20 = c20 + wp.cw_mul(a2, x0)
+            c21 = c21 + wp.cw_mul(a2, x1)
+            c22 = c22 + wp.cw_mul(a2, x2)
+            c23 = c23 + wp.cw_mul(a2, x3)
+            c30 = c30 + wp.cw_mul(a3, x0)
+            c31 = c31 + wp.cw_mul(a3, x1)
+            c32 = c32 + wp.cw_mul(a3, x2)
+            c33 = c33 + wp.cw_mul(a3, x3)
+    _store_weight_adjoints(s, o0, i0, one, c00, c01, c02, c03, adj_w_out)
+    _store_weight_adjoints(s, o0 + 1, i0, one, c10, c11, c12, c13, adj_w_out)
+    _store_weight_adjoints(s, o0 + 2, i0, one, c20, c21, c22, c23, adj_w_out)
+    _store_weight_adjoints(s, o0 + 3, i0, one, c30, c31, c32, c33, adj_w_out)
+    if ig == 0:  # bias: its own loop (kept out of the FMA loop, where it spilled)
+        for blk in range(blk0, blk1):
+            b0 = b0 + adj_z_blk_in[s, blk, o0]
+            b1 = b1 + adj_z_blk_in[s, blk, o1]
+            b2 = b2 + adj_z_blk_in[s, blk, o2]
+            b3 = b3 + adj_z_blk_in[s, blk, o3]
+        wp.atomic_add(adj_b_out, s, o0, wp.dot(b0, one))
+        if o0 + 1 < rows:
+            wp.atomic_add(adj_b_out, s, o0 + 1, wp.dot(b1, one))
+        if o0 + 2 < rows:
+            wp.atomic_add(adj_b_out, s, o0 + 2, wp.dot(b2, one))
+        if o0 + 3 < rows:
+            wp.atomic_add(adj_b_out, s, o0 + 3, wp.dot(b3, one))
+
+
+@wp.func
+def _unpack_state(
+    s: int,
+    b: int,
+    wb: int,
+    z_blk_in: wp.array3d(dtype=Any),
+    jz_blk_in: wp.array4d(dtype=Any),
+    hyper_in: wp.array(dtype=Any),
+    n_diag: int,
+    z_out: wp.array3d(dtype=Any),
+    jz_out: wp.array4d(dtype=Any),
+):
+    """Lane blocks [S, NB, rows] / [S, NB, n, rows] -> per-state [S, B, rows (+ 2 n_diag)] /
+    [S, B, n, rows]. For a Cholesky head (n_diag = n) the value rows are followed by the cached
+    diagonal L_ii = softplus(l_i + alpha) + eps and sigmoid(l_i + alpha) (see _chol_l).
+    State b's lane block is read from block wb of the inputs."""
+    lane = b - (b // LANES) * LANES
+    n = jz_blk_in.shape[2]
+    rows = jz_out.shape[3]
+    for r in range(rows):
+        z_out[s, b, r] = z_blk_in[s, wb, r][lane]
+        for k in range(n):
+            jz_out[s, b, k, r] = jz_blk_in[s, wb, k, r][lane]
+    alpha = hyper_in[0]
+    for i in range(n_diag):
+        x = z_blk_in[s, wb, i][lane] + alpha
+        z_out[s, b, rows + i] = _softplus(x) + hyper_in[1]
+        z_out[s, b, rows + n_diag + i] = _sigmoid(x)
+
+
+@wp.kernel
+def unpack_blk_kernel(
+    z_blk_in: wp.array3d(dtype=Any),
+    jz_blk_in: wp.array4d(dtype=Any),
+    hyper_in: wp.array(dtype=Any),
+    n_diag: int,
+    z_out: wp.array3d(dtype=Any),
+    jz_out: wp.array4d(dtype=Any),
+):
+    """Per-state head rows from the lane blocks (see _unpack_state); thread per (s, b)."""
+    s, b = wp.tid()
+    _unpack_state(s, b, b // LANES, z_blk_in, jz_blk_in, hyper_in, n_diag, z_out, jz_out)
+
+
+@wp.func
+def _mlp2_block(
+    s: int,
+    blk: int,
+    q_in: wp.array3d(dtype=Any),
+    sincos_in: wp.array(dtype=wp.int32),
+    ones_blk_in: wp.array(dtype=Any),
+    hyper_in: wp.array(dtype=Any),
+    n_diag: int,
+    act: int,
+    keep_blocks: int,
+    w0_in: wp.array3d(dtype=Any),
+    b0_in: wp.array2d(dtype=Any),
+    w1_in: wp.array3d(dtype=Any),
+    b1_in: wp.array2d(dtype=Any),
+    wh_in: wp.array3d(dtype=Any),
+    bh_in: wp.array2d(dtype=Any),
+    x_blk_out: wp.array3d(dtype=Any),
+    jx_blk_out: wp.array4d(dtype=Any),
+    z0_blk_out: wp.array3d(dtype=Any),
+    jz0_blk_out: wp.array4d(dtype=Any),
+    h0_blk_out: wp.array3d(dtype=Any),
+    jh0_blk_out: wp.array4d(dtype=Any),
+    z1_blk_out: wp.array3d(dtype=Any),
+    jz1_blk_out: wp.array4d(dtype=Any),
+    h1_blk_out: wp.array3d(dtype=Any),
+    jh1_blk_out: wp.array4d(dtype=Any),
+    z2_blk_out: wp.array3d(dtype=Any),
+    jz2_blk_out: wp.array4d(dtype=Any),
+    h2_blk_out: wp.array3d(dtype=Any),
+    jh2_blk_out: wp.array4d(dtype=Any),
+    head_out: wp.array3d(dtype=Any),
+    jhead_out: wp.array4d(dtype=Any),
+):
+    """Body of mlp2_blk_fwd_kernel for lane block blk of seed s."""
+    wb = blk * keep_blocks
+    _features_block(s, blk, wb, q_in, sincos_in, ones_blk_in, x_blk_out, jx_blk_out)
+    for og in range((w0_in.shape[1] + FWD_ROWS - 1) // FWD_ROWS):
+        _dense_group(
+            s, wb, og, w0_in, b0_in, ones_blk_in, x_blk_out, jx_blk_out, act,
+            z0_blk_out, jz0_blk_out, h0_blk_out, jh0_blk_out,
+        )  # fmt: skip
+    for og in range((w1_in.shape[1] + FWD_ROWS - 1) // FWD_ROWS):
+        _dense_group(
+            s, wb, og, w1_in, b1_in, ones_blk_in, h0_blk_out, jh0_blk_out, act,
+            z1_blk_out, jz1_blk_out, h1_blk_out, jh1_blk_out,
+        )  # fmt: skip
+    for og in range((wh_in.shape[1] + FWD_ROWS - 1) // FWD_ROWS):
+        _dense_group(
+            s, wb, og, wh_in, bh_in, ones_blk_in, h1_blk_out, jh1_blk_out, 0,
+            z2_blk_out, jz2_blk_out, h2_blk_out, jh2_blk_out,
+        )  # fmt: skip
+    nb = q_in.shape[1]
+    for lane in range(LANES):
+        b = blk * LANES + lane
+        if b < nb:
+            _unpack_state(s, b, wb, h2_blk_out, jh2_blk_out, hyper_in, n_diag, head_out, jhead_out)
+
+
+@wp.kernel
+def mlp2_blk_fwd_kernel(
+    q_in: wp.array3d(dtype=Any),
+    sincos_in: wp.array(dtype=wp.int32),
+    ones_blk_in: wp.array(dtype=Any),
+    hyper_in: wp.array(dtype=Any),
+    n_diag: int,
+    act: int,
+    keep_blocks: int,
+    w0_in: wp.array3d(dtype=Any),
+    b0_in: wp.array2d(dtype=Any),
+    w1_in: wp.array3d(dtype=Any),
+    b1_in: wp.array2d(dtype=Any),
+    wh_in: wp.array3d(dtype=Any),
+    bh_in: wp.array2d(dtype=Any),
+    x_blk_out: wp.array3d(dtype=Any),
+    jx_blk_out: wp.array4d(dtype=Any),
+    z0_blk_out: wp.array3d(dtype=Any),
+    jz0_blk_out: wp.array4d(dtype=Any),
+    h0_blk_out: wp.array3d(dtype=Any),
+    jh0_blk_out: wp.array4d(dtype=Any),
+    z1_blk_out: wp.array3d(dtype=Any),
+    jz1_blk_out: wp.array4d(dtype=Any),
+    h1_blk_out: wp.array3d(dtype=Any),
+    jh1_blk_out: wp.array4d(dtype=Any),
+    z2_blk_out: wp.array3d(dtype=Any),
+    jz2_blk_out: wp.array4d(dtype=Any),
+    h2_blk_out: wp.array3d(dtype=Any),
+    jh2_blk_out: wp.array4d(dtype=Any),
+    head_out: wp.array3d(dtype=Any),
+    jhead_out: wp.array4d(dtype=Any),
+):
+    """A whole depth-2 network (features, two hidden layers, identity head, per-state head rows)
+    for one lane block: the same outputs as features_blk_fwd + 3 x dense_blk_fwd + unpack_blk,
+    in one launch, with the block's activations still in cache for the next layer; thread per
+    (s, block). keep_blocks = 0 (CPU only, where the threads of a launch run one after another):
+    every block reuses buffer block 0 (a forward-only pass: nothing kept for the adjoint, the
+    working set stays in L1); 1: block blk's activations stay in buffer block blk."""
+    s, blk = wp.tid()
+    _mlp2_block(
+        s, blk, q_in, sincos_in, ones_blk_in, hyper_in, n_diag, act, keep_blocks, w0_in, b0_in, w1_in,
+        b1_in, wh_in, bh_in, x_blk_out, jx_blk_out, z0_blk_out, jz0_blk_out, h0_blk_out, jh0_blk_out,
+        z1_blk_out, jz1_blk_out, h1_blk_out, jh1_blk_out, z2_blk_out, jz2_blk_out, h2_blk_out,
+        jh2_blk_out, head_out, jhead_out,
+    )  # fmt: skip
+
+
+@wp.kernel
+def pack_blk_kernel(
+    z_in: wp.array3d(dtype=Any),
+    jz_in: wp.array4d(dtype=Any),
+    ones_blk_in: wp.array(dtype=Any),
+    z_blk_out: wp.array3d(dtype=Any),
+    jz_blk_out: wp.array4d(dtype=Any),
+):
+    """Per-state [S, B, rows] / [S, B, n, rows] -> lane blocks (padding lanes 0); per (s, block, row)."""
+    s, blk, r = wp.tid()
+    nb = z_in.shape[1]
+    n = jz_in.shape[2]
+    zero = ones_blk_in[0] * z_in.dtype(0.0)
+    v = zero
+    for lane in range(wp.static(LANES)):
+        b = blk * LANES + lane
+        if b < nb:
+            v[lane] = z_in[s, b, r]
+    z_blk_out[s, blk, r] = v
+    for k in range(n):
+        v = zero
+        for lane in range(wp.static(LANES)):
+            b = blk * LANES + lane
+            if b < nb:
+                v[lane] = jz_in[s, b, k, r]
+        jz_blk_out[s, blk, k, r] = v
