@@ -98,17 +98,9 @@ def run_all(
 
 
 def _run_ray(todo: list[str], out: Path, quick: bool, workers: int, address: str | None, log) -> dict:
-    import os
+    from experiments.sweep import start_ray
 
-    import ray
-
-    if not ray.is_initialized():
-        if address:
-            ray.init(address=address, log_to_driver=False)
-        else:
-            os.environ.setdefault("RAY_AUTH_MODE", "disabled")
-            ray.init(address="local", num_cpus=workers, include_dashboard=False, _node_ip_address="127.0.0.1",
-                     log_to_driver=False)  # fmt: skip
+    ray = start_ray(workers, address)
     remote = ray.remote(num_cpus=1, max_retries=1)(run_experiment)
     refs = {remote.remote(name, str(out.resolve()), quick): name for name in todo}
     errors = {}

@@ -213,7 +213,9 @@ def _run_local(pending: list[dict], out: Path, bar) -> dict[str, str]:
     return failed
 
 
-def _run_ray(pending: list[dict], out: Path, bar, workers: int, address: str | None, retries: int):
+def start_ray(workers: int, address: str | None):
+    """Join the cluster at ``address``, or start a private Ray instance on loopback with ``workers``
+    CPUs; a no-op if Ray is already initialised in this process. Returns the ``ray`` module."""
     import ray
 
     if not ray.is_initialized():
@@ -228,6 +230,11 @@ def _run_ray(pending: list[dict], out: Path, bar, workers: int, address: str | N
                 _node_ip_address="127.0.0.1",
                 log_to_driver=False,
             )
+    return ray
+
+
+def _run_ray(pending: list[dict], out: Path, bar, workers: int, address: str | None, retries: int):
+    ray = start_ray(workers, address)
     remote = ray.remote(num_cpus=1, max_retries=retries, retry_exceptions=False)(execute_task)
     refs = {remote.remote(cell, str(out.resolve())): cell for cell in pending}
     failed = {}
