@@ -31,7 +31,7 @@ epochs = {epochs}
 
 def main(argv=None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--epochs", type=int, default=60)
+    parser.add_argument("--epochs", type=int, default=200)
     parser.add_argument("--json", default=None)
     args = parser.parse_args(argv)
 

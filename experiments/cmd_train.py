@@ -41,9 +41,15 @@ def register(sub) -> None:
         ("checkpoint-every", int),
         ("val-every", int),
         ("patience", int),
+        ("lr-min", float),
+        ("refine-iters", int),
+        ("actuator-penalty", float),
     ):
         tr.add_argument(f"--{name}", type=typ, default=None)
     tr.add_argument("--activation", default=None)
+    tr.add_argument("--lr-schedule", default=None, help="constant, cosine, exponential (lr -> lr-min)")
+    tr.add_argument("--friction", default=None, help="learnable friction terms, e.g. viscous,coulomb")
+    tr.add_argument("--actuator", default=None, help="whitebox (u = tau + f) or blackbox (G(q) u)")
     tr.add_argument("--loss", default=None, help="auto, inverse, forward, combined, hamiltonian")
     tr.add_argument("--dtype", default=None, choices=("float32", "float64"))
     tr.add_argument("--out", required=True, help="run folder (checkpoint: OUT/model.ckpt)")
@@ -108,6 +114,12 @@ def _train(args) -> int:
         checkpoint_every=args.checkpoint_every,
         val_every=args.val_every,
         patience=args.patience,
+        lr_min=args.lr_min,
+        lr_schedule=args.lr_schedule,
+        refine_iters=args.refine_iters,
+        friction=args.friction,
+        actuator=args.actuator,
+        actuator_penalty=args.actuator_penalty,
         activation=args.activation,
         loss=args.loss,
         dtype=args.dtype,

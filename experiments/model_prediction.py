@@ -57,10 +57,17 @@ PAPER = {
 
 @dataclass
 class Preset:
+    """Training budget of one run. ``epochs`` / ``refine`` are ``{dataset: {model: n}}``: Adam epochs
+    (the paper's optimiser, lr ``lr`` decayed to ``lr_min`` by ``lr_schedule``), then ``refine``
+    full-batch stacked L-BFGS iterations (:mod:`learners.lbfgs`; 0 for none)."""
+
     name: str
     seeds: int = 10
-    epochs: dict = field(default_factory=dict)  # {dataset: {model: epochs}}
+    epochs: dict = field(default_factory=dict)
+    refine: dict = field(default_factory=dict)
     lr: float = 1e-4
+    lr_schedule: str = "constant"
+    lr_min: float = 1e-6
     batch_size: int = 512
     uniform_samples: int = 100_000
     uniform_test_samples: int = 10_000
@@ -72,42 +79,42 @@ class Preset:
     losses: dict = field(default_factory=lambda: {"delan-blackbox": "inverse"})
 
 
+def _per_model(value: int, **overrides: int) -> dict:
+    return {m: overrides.get(m.replace("-", "_"), value) for m in MODELS if m != "sysid"} | {"sysid": 1}
+
+
 def full_preset(seeds: int = 10) -> Preset:
-    ep = {
-        "delan-structured": 2000,
-        "delan-blackbox": 1000,
-        "hnn-structured": 3000,
-        "hnn-blackbox": 3000,
-        "ffnn": 3000,
-        "sysid": 1,
-    }
-    epu = {k: max(1, v // 20) for k, v in ep.items()}
-    return Preset("full", seeds, {"character": ep, "uniform": epu}, lr=1e-3)
+    """The full run: Adam to a plateau, then L-BFGS to convergence on the (small) character set.
+
+    On the 100k-sample uniform set a full-batch L-BFGS iteration costs ~10 s for 10 seeds on 2 cores,
+    so the uniform set gets a longer Adam phase and no refinement. The black-box Lagrangian's Hessian
+    makes its iterations ~6x dearer than the structured model's, hence its smaller budgets.
+    """
+    return Preset(
+        "full",
+        seeds,
+        epochs={"character": _per_model(300, delan_blackbox=150), "uniform": _per_model(150)},
+        refine={
+            "character": _per_model(3000, delan_blackbox=500, hnn_blackbox=1500, ffnn=2000),
+            "uniform": _per_model(0),
+        },
+        lr=3e-3,
+        lr_schedule="cosine",
+        lr_min=1e-5,
+    )
 
 
 def quick_preset(seeds: int = 10) -> Preset:
-    """Budgets sized for < 10 min on 2 free cores (lr raised to 1e-2 to converge in few epochs)."""
-    ep = {
-        "delan-structured": 40,
-        "delan-blackbox": 60,
-        "hnn-structured": 60,
-        "hnn-blackbox": 150,
-        "ffnn": 300,
-        "sysid": 1,
-    }
-    epu = {
-        "delan-structured": 8,
-        "delan-blackbox": 12,
-        "hnn-structured": 12,
-        "hnn-blackbox": 30,
-        "ffnn": 60,
-        "sysid": 1,
-    }
+    """Budgets sized for < 10 min on 2 free cores: a short Adam phase at a raised learning rate, then a
+    short L-BFGS refinement; a 10k-sample uniform set."""
     return Preset(
         "quick",
         seeds,
-        {"character": ep, "uniform": epu},
+        epochs={"character": _per_model(40, ffnn=150), "uniform": _per_model(15, ffnn=40)},
+        refine={"character": _per_model(100), "uniform": _per_model(30)},
         lr=1e-2,
+        lr_schedule="cosine",
+        lr_min=1e-3,
         uniform_samples=10_000,
         uniform_test_samples=1_000,
         substeps_character=1,
@@ -258,7 +265,10 @@ def run(
                 model=name,
                 seeds=list(range(preset.seeds)),
                 epochs=preset.epochs[ds].get(name, 100),
+                refine_iters=preset.refine.get(ds, {}).get(name, 0),
                 lr=preset.lr,
+                lr_schedule=preset.lr_schedule,
+                lr_min=preset.lr_min,
                 loss=preset.losses.get(name, "auto"),
                 batch_size=preset.batch_size,
                 dtype=preset.dtype,
@@ -280,6 +290,7 @@ def run(
                 "train_s": t_train,
                 "eval_s": time.time() - t0 - t_train,
                 "epochs": hist["epochs_done"],
+                "refine_iters": hist.get("refine_iters_done", 0),
                 "resumed_from_checkpoint": bool(resumed),
                 "final_train_loss": float(np.mean(hist["train_loss"][-1])) if hist["train_loss"] else None,
             }

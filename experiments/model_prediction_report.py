@@ -51,6 +51,11 @@ def write_report(path: Path, metrics: dict, preset, timings: dict, wall: float) 
         f"uniform {preset.substeps_uniform} substeps); "
         "Botev VPT uses normalised state error > 0.025.",
         "",
+        f"Training: Adam (lr {preset.lr:g}, {preset.lr_schedule} to {preset.lr_min:g}, batch "
+        f"{preset.batch_size}, weight decay 1e-5), then full-batch stacked L-BFGS iterations (column "
+        "'epochs + L-BFGS'). The paper trains with Adam alone at lr 1e-4 to convergence; the L-BFGS "
+        "phase is this harness's way to reach convergence within a CPU budget.",
+        "",
     ]
     for ds, title in (("character", "Character data (test letters e, q, v)"), ("uniform", "Uniform data")):
         if ds not in metrics:
@@ -59,7 +64,7 @@ def write_report(path: Path, metrics: dict, preset, timings: dict, wall: float) 
         head = (
             "| model | paper τ nMSE | paper VPT (s) | "
             + " | ".join(c[1] for c in COLUMNS)
-            + " | epochs | train s |"
+            + " | epochs + L-BFGS | train s |"
         )
         lines += [head, "|" + "---|" * (head.count("|") - 1)]
         for name, m in metrics[ds].items():
@@ -67,7 +72,7 @@ def write_report(path: Path, metrics: dict, preset, timings: dict, wall: float) 
             ptau, pvpt = (f"{p[0]:.1e}", p[1]) if p else ("–", "–")
             t = timings.get(ds, {}).get(name, {})
             cells = [LABELS.get(name, name) + f" (`{name}`)", ptau, pvpt] + [_fmt(m, c[0]) for c in COLUMNS]
-            cells += [str(t.get("epochs", "")), f"{t.get('train_s', 0):.0f}"]
+            cells += [f"{t.get('epochs', '')} + {t.get('refine_iters', 0)}", f"{t.get('train_s', 0):.0f}"]
             lines.append("| " + " | ".join(cells) + " |")
         lines.append("")
     lines += ["## Paper's qualitative claims, checked on this run", ""]

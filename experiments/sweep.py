@@ -234,9 +234,13 @@ def start_ray(workers: int, address: str | None):
 
 
 def _run_ray(pending: list[dict], out: Path, bar, workers: int, address: str | None, retries: int):
+    from experiments.sweep_tasks import estimate_cost
+
     ray = start_ray(workers, address)
     remote = ray.remote(num_cpus=1, max_retries=retries, retry_exceptions=False)(execute_task)
-    refs = {remote.remote(cell, str(out.resolve())): cell for cell in pending}
+    # longest task first (LPT): the workers finish together instead of one waiting on a late long task
+    order = sorted(pending, key=estimate_cost, reverse=True)
+    refs = {remote.remote(cell, str(out.resolve())): cell for cell in order}
     failed = {}
     waiting = list(refs)
     while waiting:

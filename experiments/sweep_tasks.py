@@ -51,7 +51,14 @@ def train_eval(cell: dict, task_dir: Path) -> dict:
         raise SweepConfigError(f"unknown data set {cell['dataset']!r}; known: {', '.join(data)}")
     d = data[cell["dataset"]]
     epochs = fixed.pop("epochs", preset.epochs[cell["dataset"]].get(cell["model"], 100))
-    settings = {"lr": preset.lr, "batch_size": preset.batch_size, **fixed, **cell.get("hparams", {})}
+    settings = {
+        "lr": preset.lr,
+        "lr_schedule": preset.lr_schedule,
+        "lr_min": preset.lr_min,
+        "batch_size": preset.batch_size,
+        **fixed,
+        **cell.get("hparams", {}),
+    }
     cfg = make_config(
         cell["system"],
         model=cell["model"],
@@ -69,6 +76,20 @@ def train_eval(cell: dict, task_dir: Path) -> dict:
 
 
 TASKS: dict[str, Callable[[dict, Path], dict]] = {"train-eval": train_eval}
+
+# relative cost of one training sample per model at equal width (measured on the character set)
+_MODEL_COST = {"delan-blackbox": 6.0, "delan-structured": 1.0, "hnn-blackbox": 0.8, "hnn-structured": 0.6}
+
+
+def estimate_cost(cell: dict) -> float:
+    """A rough relative cost of a task (for longest-first scheduling): epochs x seeds x width^2 x the
+    model's per-sample cost; 1.0 for what it cannot judge."""
+    if cell.get("task") != "train-eval":
+        return 1.0
+    merged = {**cell.get("fixed", {}), **cell.get("hparams", {})}
+    width = float(merged.get("width", 64))
+    epochs = float(merged.get("epochs", 100)) + float(merged.get("refine_iters", 0))
+    return epochs * len(cell.get("seeds", [0])) * width**2 * _MODEL_COST.get(cell.get("model"), 0.15)
 
 
 def resolve_task(name: str) -> Callable[[dict, Path], dict]:

@@ -46,3 +46,7 @@ class SingularHessianError(DelanError, FloatingPointError):
 
 class EnergyNotAvailableError(DelanError, NotImplementedError):
     """The model has no energy (the feed-forward baseline)."""
+
+
+class UnsupportedJointError(DelanError, ValueError):
+    """A robot model the sysid kinematic tree cannot describe (the message names the joint and its type)."""

@@ -111,15 +111,20 @@ def rk4_rollout(model: StackedModel, q0, v0, tau, dt: float, substeps: int = 1):
     return torch.stack(qs, 2), torch.stack(vs, 2), torch.stack(oks, 2)
 
 
-def multistep_loss(model, q0, v0, tau, q_target, v_target, dt: float, weights, substeps: int = 1):
+def multistep_loss(
+    model, q0, v0, tau, q_target, v_target, dt: float, weights, substeps: int = 1, use_warp: bool = True
+):
     """Per-seed multi-step loss: mean over the k predicted steps of ||q - q_hat||^2_Wq + ||v - v_hat||^2_Wv.
 
     q0, v0 [S,B,n]; tau, q_target, v_target [S,B,k,n]. ``weights`` has ``q`` and ``qd`` (or ``p`` for
-    Hamiltonian models). Differentiated by torch autograd through :func:`rk4_rollout`
-    (``learners.warp_bridge.multi_step_loss`` offers the Warp-adjoint equivalent for structured models,
-    un-normalised; not wired in here yet).
+    Hamiltonian models). Structured models roll out in the Warp kernels and are differentiated by
+    their hand-written adjoints (``model.rollout_with_grad``; ``use_warp=False`` forces torch);
+    every other model by torch autograd through :func:`rk4_rollout`. Both give the same loss and
+    gradients (tested to 1e-10 in float64).
     """
-    q, v, ok = rk4_rollout(model, q0, v0, tau, dt, substeps)
+    warp = getattr(model, "rollout_with_grad", None) if use_warp else None
+    out = warp(q0, v0, tau, dt, substeps) if warp is not None else None
+    q, v, ok = out if out is not None else rk4_rollout(model, q0, v0, tau, dt, substeps)
     vkey = "p" if model.coords == "p" else "qd"
     eq = torch.where(ok[:, :, 1:, None], q[:, :, 1:] - q_target, 0.0)
     ev = torch.where(ok[:, :, 1:, None], v[:, :, 1:] - v_target, 0.0)

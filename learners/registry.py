@@ -3,8 +3,10 @@
 ``build_model(name, n_dof, seeds, **options)`` returns a :class:`learners.models.base.StackedModel`.
 Options understood by the networks: ``width, depth, activation, continuous`` (per joint, sin/cos
 features), ``dtype``; structured models also ``alpha`` (softplus shift), ``eps``, ``shared_trunk``,
-``use_warp``; ``sysid`` takes ``system`` (only "pendulum2" has a chain description), ``ridge``,
-``consistent`` (physically consistent fit), ``friction`` (viscous columns).
+``use_warp``; ``sysid`` takes ``system`` ("pendulum2": the paper's planar chain; any other name or robot file
+``sim.load_system`` knows: the kinematic tree of its Newton model, :mod:`learners.sysid_tree`),
+``ridge``, ``consistent`` (physically consistent fit), ``friction`` (viscous columns; default: off
+for pendulum2, on for a tree whose system has damping), ``theta0``.
 """
 
 from __future__ import annotations
@@ -56,13 +58,24 @@ def build_model(name: str, n_dof: int, seeds: Sequence[int], **options) -> Stack
     from learners.sysid import SystemIdentification, pendulum2_chain
 
     system = options.get("system", "pendulum2")
-    if system != "pendulum2":
-        raise ConfigError(f"sysid has a kinematic-chain description only for 'pendulum2', not {system!r}")
-    chain, theta0 = pendulum2_chain(friction=bool(options.get("friction", False)))
+    friction = options.get("friction")
+    if system == "pendulum2":  # the planar chain: its theta0 reproduces the paper's data exactly
+        description, theta0 = pendulum2_chain(friction=bool(friction))
+    else:  # any system sim.load_system knows: the kinematic tree of its Newton model
+        from learners.sysid_tree import tree_from_system
+
+        if friction is None:  # default: viscous columns where the system has damping
+            import sim
+
+            friction = bool(sim.load_system(system).damping.any())
+        description = tree_from_system(system, friction=bool(friction))
+        theta0 = description.theta0
+    if description.n_dof != n_dof:
+        raise ConfigError(f"sysid: system {system!r} has {description.n_dof} DoF, not {n_dof}")
     if options.get("theta0") is not None:
         theta0 = options["theta0"]
     return SystemIdentification(
-        chain,
+        description,
         theta0,
         seeds,
         dtype=torch.float64,

@@ -4,21 +4,26 @@ The regressor is computed generically from a rigid-body chain description by lin
 dynamics is linear and homogeneous in each link's inertial parameters, so column k of ``A`` is the
 inverse dynamics evaluated with ``theta = e_k`` (no hand-derived features).
 
-Kinematics supported: a planar serial chain of revolute joints (:class:`PlanarChain`; link lengths
-``lengths [n]`` in m, gravity ``gravity`` in m/s^2 along -y of the plane, angles from the x axis, each
-joint angle relative to the previous link). Per link the parameters are
-``[m, m c_x, m c_y, I_o]`` (kg, kg m, kg m, kg m^2; first moment in the link frame, inertia about
-the joint axis), plus optionally one viscous coefficient per joint (N m s/rad).
-:func:`pendulum2_chain` gives the chain and nominal parameters that reproduce the paper's 2-link data
-(``/work/shared/data/README.md``: H11 = 1.372729 + cos q2, ...). Other robots (Newton models of the
-cart-pole, Furuta, WAM) are not covered yet.
+Descriptions (anything with the interface of :class:`SystemIdentification`):
+- a planar serial chain of revolute joints (:class:`PlanarChain`; link lengths ``lengths [n]`` in m,
+  gravity ``gravity`` in m/s^2 along -y of the plane, angles from the x axis, each joint angle relative
+  to the previous link). Per link the parameters are ``[m, m c_x, m c_y, I_o]`` (kg, kg m, kg m, kg m^2;
+  first moment in the link frame, inertia about the joint axis), plus optionally one viscous
+  coefficient per joint (N m s/rad). :func:`pendulum2_chain` gives the chain and nominal parameters that
+  reproduce the paper's 2-link data (``/work/shared/data/README.md``: H11 = 1.372729 + cos q2, ...).
+- a kinematic tree read from a Newton model (:mod:`learners.sysid_tree`: revolute/prismatic joints,
+  10 parameters per body, armature and friction per joint), for the cart-pole, Furuta pendulum, WAM and
+  any robot file ``sim.load_system`` reads; theta0 = the model's nominal parameters.
 
 Fits:
 - :meth:`SystemIdentification.fit_ridge`: ``theta* = theta0 + (A^T A + lambda^2 I)^-1 A^T (tau - A theta0)``
   (closed form, the paper's prior toward nominal parameters).
-- :meth:`SystemIdentification.fit_consistent`: physically consistent parameters (m = exp(a) > 0,
-  I_c = exp(b) > 0, I_o = I_c + m |c|^2 by the parallel-axis theorem, viscous d = z^2 >= 0) by L-BFGS on
-  the same objective.
+- :meth:`SystemIdentification.fit_consistent`: physically consistent parameters by L-BFGS on the same
+  objective (reduced to a P x P system by a QR of A), best of two starts (the consistent points
+  nearest theta0 and nearest the ridge solution). Planar: m = exp(a) > 0, I_c = exp(b) > 0,
+  I_o = I_c + m |c|^2 (parallel-axis theorem), viscous d = z^2 >= 0; tree: log-Cholesky
+  pseudo-inertia per body (m > 0, COM inertia SPD with the triangle inequalities), armature and
+  friction z^2 >= 0.
 """
 
 from __future__ import annotations
@@ -48,6 +53,53 @@ class PlanarChain:
     @property
     def n_params(self) -> int:
         return PARAMS_PER_LINK * self.n_dof + (self.n_dof if self.friction else 0)
+
+    # ---- the description interface used by SystemIdentification (shared with KinematicTree) ----
+    def config(self) -> dict:
+        return dict(lengths=list(self.lengths), gravity=self.gravity)
+
+    def inverse_dynamics(self, theta, q, qd, qdd) -> torch.Tensor:
+        return planar_inverse_dynamics(self, theta, q, qd, qdd)
+
+    def regressor(self, q, qd, qdd) -> np.ndarray:
+        return regressor(self, q, qd, qdd)
+
+    def potential(self, theta: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
+        """V (J) = g * sum_i (m_i y_origin_i + h_i,y in world); theta ``[..., P]``, q ``[..., n]``."""
+        phi = torch.zeros_like(q[..., 0])
+        y0 = torch.zeros_like(phi)
+        V = torch.zeros_like(phi)
+        for i in range(self.n_dof):
+            phi = phi + q[..., i]
+            m, hx, hy = theta[..., 4 * i], theta[..., 4 * i + 1], theta[..., 4 * i + 2]
+            V = V + self.gravity * (m * y0 + torch.sin(phi) * hx + torch.cos(phi) * hy)
+            y0 = y0 + self.lengths[i] * torch.sin(phi)
+        return V
+
+    def consistent_init(self, theta0) -> tuple[torch.Tensor, dict]:
+        """Unconstrained z of :meth:`consistent_theta` near theta0 (m = exp(a), I_c = exp(b))."""
+        th0 = np.asarray(theta0, dtype=np.float64)
+        n = self.n_dof
+        z0 = []
+        for i in range(n):
+            m, hx, hy, io = (float(v) for v in th0[4 * i : 4 * i + 4])
+            m = max(m, 1e-6)
+            cx, cy = hx / m, hy / m
+            z0 += [np.log(m), cx, cy, np.log(max(io - m * (cx**2 + cy**2), 1e-3))]
+        if self.friction:
+            z0 += list(np.sqrt(np.maximum(th0[4 * n :], 1e-2)))
+        return torch.tensor(z0, dtype=torch.float64), {}
+
+    def consistent_theta(self, z: torch.Tensor, ctx: dict) -> torch.Tensor:
+        n = self.n_dof
+        parts = []
+        for i in range(n):
+            a, cx, cy, b = z[4 * i : 4 * i + 4]
+            m = torch.exp(a)
+            parts += [m, m * cx, m * cy, torch.exp(b) + m * (cx**2 + cy**2)]
+        if self.friction:
+            parts += list(z[4 * n :] ** 2)
+        return torch.stack(parts)
 
 
 def pendulum2_chain(friction: bool = False) -> tuple[PlanarChain, np.ndarray]:
@@ -121,96 +173,122 @@ def regressor(chain: PlanarChain, q, qd, qdd) -> np.ndarray:
 
 class SystemIdentification(StackedModel):
     """Linear-in-parameters rigid-body model; ``theta [S, P]`` (a copy per seed, fits are deterministic
-    unless the seeds get different data)."""
+    unless the seeds get different data).
+
+    ``description`` is a :class:`PlanarChain` or a :class:`learners.sysid_tree.KinematicTree`: anything
+    with ``n_dof``, ``n_params``, ``config()``, ``inverse_dynamics(theta, q, qd, qdd)`` (torch, linear in
+    theta, theta ``[..., P]`` broadcast against ``[..., n]``), ``regressor(q, qd, qdd) -> [B, n, P]``,
+    ``potential(theta, q)`` and the consistent parametrisation ``consistent_init(theta0) -> (z0, ctx)``,
+    ``consistent_theta(z, ctx) -> theta``.
+    """
 
     name = "sysid"
     coords = "qd"
 
     def __init__(
         self,
-        chain: PlanarChain,
+        description,
         theta0: Sequence[float],
         seeds: Sequence[int] = (0,),
         dtype: torch.dtype = torch.float64,
         ridge: float = 1e-6,
         consistent: bool = False,
     ):
-        super().__init__(chain.n_dof, seeds, dtype)
-        self.chain = chain
+        super().__init__(description.n_dof, seeds, dtype)
+        self.description = description
+        self.chain = description  # former name, kept for callers
+        P = description.n_params
         theta0 = torch.as_tensor(np.asarray(theta0, dtype=np.float64), dtype=dtype)
-        if theta0.shape != (chain.n_params,):
-            raise ValueError(f"theta0 must have {chain.n_params} entries, got {tuple(theta0.shape)}")
+        if theta0.shape != (P,):
+            raise ValueError(f"theta0 must have {P} entries, got {tuple(theta0.shape)}")
         self.register_buffer("theta0", theta0)
         self.register_buffer("theta", theta0.expand(self.S, -1).clone())
         self.ridge = float(ridge)
         self.consistent = bool(consistent)
-        self.config = dict(
-            ridge=ridge, consistent=consistent, lengths=list(chain.lengths), gravity=chain.gravity
-        )
+        self.config = dict(ridge=ridge, consistent=consistent, **description.config())
 
     # ---- fits ------------------------------------------------------------------------------
+    def _regressor(self, q, qd, qdd) -> np.ndarray:
+        return self.description.regressor(q, qd, qdd).reshape(-1, self.description.n_params)
+
     def fit_ridge(self, q, qd, qdd, tau, ridge: float | None = None) -> np.ndarray:
-        """Closed-form ridge regression toward theta0; sets and returns theta [P]."""
+        """Ridge regression toward theta0, ``theta0 + (A^T A + lambda^2 I)^-1 A^T (tau - A theta0)``,
+        solved as the equivalent stacked least-squares problem ``[A; lambda I] d = [tau - A theta0; 0]``
+        (SVD; better conditioned than the normal equations); sets and returns theta [P]."""
         lam = self.ridge if ridge is None else float(ridge)
-        A = regressor(self.chain, q, qd, qdd).reshape(-1, self.chain.n_params)
-        y = np.asarray(tau, dtype=np.float64).reshape(-1)
-        th0 = self.theta0.numpy()
-        lhs = A.T @ A + lam**2 * np.eye(A.shape[1])
-        theta = th0 + np.linalg.solve(lhs, A.T @ (y - A @ th0))
+        A = self._regressor(q, qd, qdd)
+        theta = self._ridge_solve(A, np.asarray(tau, dtype=np.float64).reshape(-1), lam)
         self.theta.copy_(torch.as_tensor(theta, dtype=self.dtype).expand(self.S, -1))
         return theta
 
-    def _consistent_theta(self, z: torch.Tensor) -> torch.Tensor:
-        n = self.chain.n_dof
-        parts = []
-        for i in range(n):
-            a, cx, cy, b = z[4 * i : 4 * i + 4]
-            m = torch.exp(a)
-            parts += [m, m * cx, m * cy, torch.exp(b) + m * (cx**2 + cy**2)]
-        if self.chain.friction:
-            parts += list(z[4 * n :] ** 2)
-        return torch.stack(parts)
+    def _ridge_solve(self, A: np.ndarray, y: np.ndarray, lam: float) -> np.ndarray:
+        th0 = self.theta0.double().numpy()
+        P = A.shape[1]
+        lhs = np.concatenate([A, lam * np.eye(P)])
+        rhs = np.concatenate([y - A @ th0, np.zeros(P)])
+        return th0 + np.linalg.lstsq(lhs, rhs, rcond=None)[0]
 
     def fit_consistent(
-        self, q, qd, qdd, tau, iterations: int = 200, ridge: float | None = None
+        self,
+        q,
+        qd,
+        qdd,
+        tau,
+        iterations: int = 200,
+        ridge: float | None = None,
+        starts: Sequence[str] = ("prior", "ridge"),
     ) -> np.ndarray:
-        """Physically consistent fit (positive masses and inertias, parallel-axis theorem) by L-BFGS."""
+        """Physically consistent fit by L-BFGS on the ridge objective over the description's
+        unconstrained parametrisation (planar: m = exp(a), I_c = exp(b), parallel-axis theorem;
+        tree: log-Cholesky pseudo-inertias).
+
+        One L-BFGS run per entry of ``starts``, from the consistent point nearest theta0 (``"prior"``)
+        or nearest the ridge solution (``"ridge"``); the lowest objective wins. Neither start is
+        better on every system (the objective is flat along unidentifiable parameter combinations).
+        """
         lam = self.ridge if ridge is None else float(ridge)
-        A = torch.as_tensor(regressor(self.chain, q, qd, qdd).reshape(-1, self.chain.n_params))
-        y = torch.as_tensor(np.asarray(tau, dtype=np.float64).reshape(-1))
-        n = self.chain.n_dof
-        th0 = self.theta0.to(torch.float64)
-        z0 = []
-        for i in range(n):
-            m, hx, hy, io = (float(v) for v in th0[4 * i : 4 * i + 4])
-            m = max(m, 1e-6)
-            cx, cy = hx / m, hy / m
-            z0 += [np.log(m), cx, cy, np.log(max(io - m * (cx**2 + cy**2), 1e-3))]
-        if self.chain.friction:
-            z0 += list(np.sqrt(np.maximum(th0[4 * n :].numpy(), 1e-2)))
-        z = torch.tensor(z0, dtype=torch.float64, requires_grad=True)
-        opt = torch.optim.LBFGS(
-            [z],
-            lr=1.0,
-            max_iter=iterations,
-            tolerance_grad=1e-14,
-            tolerance_change=1e-16,
-            line_search_fn="strong_wolfe",
-        )
+        desc = self.description
+        A = self._regressor(q, qd, qdd)
+        y = np.asarray(tau, dtype=np.float64).reshape(-1)
         scale = 1.0 / max(float(y.var()), 1e-12) / len(y)
+        # |A th - y|^2 = |R th - Q^T y|^2 + const (A = QR): the objective on a P x P system
+        Q, R = np.linalg.qr(A)
+        R, yr = torch.as_tensor(R), torch.as_tensor(Q.T @ y)
+        th0 = self.theta0.to(torch.float64)
 
-        def closure():
-            opt.zero_grad()
-            th = self._consistent_theta(z)
-            loss = scale * (((A @ th - y) ** 2).sum() + lam**2 * ((th - th0) ** 2).sum())
-            loss.backward()
-            return loss
+        def objective(th):
+            return scale * (((R @ th - yr) ** 2).sum() + lam**2 * ((th - th0) ** 2).sum())
 
-        for _ in range(5):
-            opt.step(closure)
-        theta = self._consistent_theta(z).detach()
-        self.theta.copy_(theta.to(self.dtype).expand(self.S, -1))
-        return theta.numpy()
+        best, best_loss = None, float("inf")
+        for start in starts:
+            if start not in ("prior", "ridge"):
+                raise ValueError(f"unknown start {start!r}; use 'prior' or 'ridge'")
+            z0, ctx = desc.consistent_init(th0.numpy() if start == "prior" else self._ridge_solve(A, y, lam))
+            z = z0.clone().requires_grad_(True)
+            opt = torch.optim.LBFGS(
+                [z],
+                lr=1.0,
+                max_iter=iterations,
+                tolerance_grad=1e-14,
+                tolerance_change=1e-16,
+                line_search_fn="strong_wolfe",
+            )
+
+            def closure(z=z, ctx=ctx, opt=opt):
+                opt.zero_grad()
+                loss = objective(desc.consistent_theta(z, ctx))
+                loss.backward()
+                return loss
+
+            for _ in range(5):
+                opt.step(closure)
+            with torch.no_grad():
+                theta = desc.consistent_theta(z, ctx)
+                loss = float(objective(theta))
+            if best is None or loss < best_loss:  # a NaN loss never wins
+                best, best_loss = theta, loss
+        self.theta.copy_(best.to(self.dtype).expand(self.S, -1))
+        return best.numpy()
 
     def fit(self, arrays: dict[str, np.ndarray]) -> np.ndarray:
         args = (arrays["q"], arrays["qd"], arrays["qdd"], arrays["tau"])
@@ -219,7 +297,7 @@ class SystemIdentification(StackedModel):
     # ---- dynamics ---------------------------------------------------------------------------
     def _id(self, q, qd, qdd):
         q, qd, qdd = self._t(q), self._t(qd), self._t(qdd)
-        return planar_inverse_dynamics(self.chain, self.theta[:, None, :], q, qd, qdd)
+        return self.description.inverse_dynamics(self.theta[:, None, :], q, qd, qdd)
 
     def inverse_t(self, q, qd, qdd):
         return self._id(q, qd, qdd)
@@ -235,19 +313,8 @@ class SystemIdentification(StackedModel):
         return torch.where(valid[..., None], qdd, torch.full_like(qdd, float("nan"))), valid
 
     def energy_t(self, q, qd):
-        """T = 1/2 qd^T H qd; V from integrating the chain's gravity (planar: sum of h_i . g-height)."""
+        """T = 1/2 qd^T H qd; V from the description (planar chain or tree, gravity's potential)."""
         q, qd = self._t(q), self._t(qd)
         H = self.mass_matrix_t(q)
         T = 0.5 * torch.einsum("sbi,sbij,sbj->sb", qd, H, qd)
-        # V = g * sum_i (m_i y_origin_i + h_i,y in world)
-        n = self.n_dof
-        th = self.theta[:, None, :]
-        phi = torch.zeros_like(q[..., 0])
-        y0 = torch.zeros_like(phi)
-        V = torch.zeros_like(phi)
-        for i in range(n):
-            phi = phi + q[..., i]
-            m, hx, hy = th[..., 4 * i], th[..., 4 * i + 1], th[..., 4 * i + 2]
-            V = V + self.chain.gravity * (m * y0 + torch.sin(phi) * hx + torch.cos(phi) * hy)
-            y0 = y0 + self.chain.lengths[i] * torch.sin(phi)
-        return T, V
+        return T, self.description.potential(self.theta[:, None, :], q)

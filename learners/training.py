@@ -21,11 +21,13 @@ import torch
 
 from learners.checkpoint import dataset_hash, load_checkpoint, save_checkpoint
 from learners.errors import ConfigError, DatasetMismatchError, NonFiniteLossError
+from learners.lbfgs import StackedLBFGS
 from learners.losses import LOSSES, compute_loss, inverse_weights
 from learners.models.base import StackedModel
 from learners.registry import MODEL_NAMES, build_model
 
 DATA_SEED_OFFSET = 7_919_000
+LR_SCHEDULES = ("constant", "cosine", "exponential")
 
 # The paper's Table (hyper-parameters of DeLaN per system); lr 1e-4, weight decay 1e-5, Adam for all.
 SYSTEM_DEFAULTS: dict[str, dict] = {
@@ -47,6 +49,8 @@ class TrainConfig:
     batch_size: int = 512
     lr: float = 1e-4
     weight_decay: float = 1e-5
+    lr_schedule: str = "constant"  # constant, cosine, exponential (lr -> lr_min over the epochs)
+    lr_min: float = 1e-6
     epochs: int = 1000
     loss: str = "auto"  # auto, inverse, forward, combined, hamiltonian, multistep
     multistep_k: int = 5  # multistep: predicted steps per window
@@ -59,13 +63,22 @@ class TrainConfig:
     val_every: int = 10  # epochs between validation passes (0: never)
     patience: int = 0  # early stopping after this many validations without improvement (0: off)
     checkpoint_every: int = 0  # epochs between checkpoints (0: only at the end)
+    refine_iters: int = 0  # full-batch stacked L-BFGS iterations after the Adam epochs (0: off)
+    refine_history: int = 50  # L-BFGS memory (pairs)
+    refine_chunk: int = 8192  # samples per forward/backward chunk of the full-batch loss
     progress: bool = True
+    friction: list[str] = field(default_factory=list)  # viscous, coulomb, stiction, stribeck (learnable)
+    friction_v_eps: float = 1e-2  # smoothing velocity of the Coulomb/stiction sign (rad/s or m/s)
+    actuator: str = "whitebox"  # whitebox: u = tau_rb + f; blackbox: G(q) u = tau_rb + f
+    actuator_penalty: float = 1e-2  # weight of |G - I|^2 (blackbox actuator)
     ridge: float = 1e-6  # sysid
     consistent: bool = False  # sysid: physically consistent fit
 
     def __post_init__(self) -> None:
         if self.model not in MODEL_NAMES:
             raise ConfigError(f"unknown model {self.model!r}; known: {', '.join(MODEL_NAMES)}")
+        if isinstance(self.friction, str):
+            self.friction = [t.strip() for t in self.friction.split(",") if t.strip()]
         if isinstance(self.seeds, int):
             self.seeds = list(range(self.seeds))
         self.seeds = [int(s) for s in self.seeds]
@@ -73,15 +86,28 @@ class TrainConfig:
             raise ConfigError(f"seeds must be a non-empty list of distinct integers, got {self.seeds}")
         if self.loss not in LOSSES:
             raise ConfigError(f"unknown loss {self.loss!r}; known: {', '.join(LOSSES)}")
+        if self.lr_schedule not in LR_SCHEDULES:
+            raise ConfigError(f"unknown lr_schedule {self.lr_schedule!r}; known: {', '.join(LR_SCHEDULES)}")
+        if not (0 < self.lr_min <= self.lr) and self.lr_schedule != "constant":
+            raise ConfigError(f"lr_min must be in (0, lr], got lr_min={self.lr_min} lr={self.lr}")
         if self.dtype not in ("float32", "float64"):
             raise ConfigError(f"dtype must be float32 or float64, got {self.dtype!r}")
-        for k in ("width", "depth", "batch_size", "epochs"):
-            if int(getattr(self, k)) < (0 if k == "epochs" else 1):
+        for k in ("width", "depth", "batch_size", "epochs", "refine_iters", "refine_history", "refine_chunk"):
+            if int(getattr(self, k)) < (0 if k in ("epochs", "refine_iters") else 1):
                 raise ConfigError(f"{k} must be positive, got {getattr(self, k)}")
 
     @property
     def torch_dtype(self) -> torch.dtype:
         return getattr(torch, self.dtype)
+
+    def lr_at(self, epoch: int) -> float:
+        """Learning rate of (0-based) ``epoch``: a pure function of the epoch, so resume is exact."""
+        if self.lr_schedule == "constant" or self.epochs <= 1:
+            return self.lr
+        frac = min(max(epoch / (self.epochs - 1), 0.0), 1.0)
+        if self.lr_schedule == "cosine":
+            return self.lr_min + 0.5 * (self.lr - self.lr_min) * (1.0 + math.cos(math.pi * frac))
+        return self.lr * (self.lr_min / self.lr) ** frac
 
 
 def make_config(system: str = "pendulum2", toml_path: str | Path | None = None, **overrides) -> TrainConfig:
@@ -106,8 +132,9 @@ def make_config(system: str = "pendulum2", toml_path: str | Path | None = None, 
 
 
 def build_from_config(cfg: TrainConfig, n_dof: int) -> StackedModel:
+    """The registry model of ``cfg``, wrapped with its friction / actuator options if any."""
     continuous = cfg.continuous if cfg.continuous is not None else None
-    return build_model(
+    model = build_model(
         cfg.model,
         n_dof,
         cfg.seeds,
@@ -122,6 +149,12 @@ def build_from_config(cfg: TrainConfig, n_dof: int) -> StackedModel:
         ridge=cfg.ridge,
         consistent=cfg.consistent,
     )
+    if not cfg.friction and cfg.actuator == "whitebox":
+        return model
+    from learners.models.actuation import FrictionConfig, wrap_model
+
+    friction = FrictionConfig.from_terms(cfg.friction, v_eps=cfg.friction_v_eps) if cfg.friction else None
+    return wrap_model(model, friction, cfg.actuator, actuator_penalty=cfg.actuator_penalty)
 
 
 class Trainer:
@@ -170,6 +203,7 @@ class Trainer:
         self.history: dict = {"train_loss": [], "val_loss": [], "epochs_done": 0}
         self.best_val = math.inf
         self.bad_checks = 0
+        self.lbfgs: StackedLBFGS | None = None
 
     # ---- state -----------------------------------------------------------------------------
     def state(self) -> dict:
@@ -184,6 +218,7 @@ class Trainer:
             "rng_states": [g.get_state() for g in self.data_gens],
             "history": self.history,
             "early_stopping": [self.best_val, self.bad_checks],
+            "refine_state": None if self.lbfgs is None else self.lbfgs.state_dict(),
         }
 
     def save(self, path: str | Path | None = None) -> None:
@@ -208,6 +243,8 @@ class Trainer:
         self.epoch = int(ck["epoch"])
         self.history = ck["history"]
         self.best_val, self.bad_checks = ck.get("early_stopping", [math.inf, 0])
+        if ck.get("refine_state") is not None:
+            self._make_lbfgs().load_state_dict(ck["refine_state"])
 
     # ---- loop ------------------------------------------------------------------------------
     def _batch(self, data: dict[str, torch.Tensor], idx: torch.Tensor) -> dict[str, torch.Tensor]:
@@ -229,12 +266,14 @@ class Trainer:
         self, data: dict[str, torch.Tensor], idx: torch.Tensor, stats: dict | None = None
     ) -> torch.Tensor:
         b = self._batch(data, idx)
+        reg = getattr(self.model, "regularizer", None)  # the black-box actuator's |G - I|^2 penalty
         if self.cfg.loss != "multistep":
-            return compute_loss(self.cfg.loss, self.model, b, self.weights, stats)
+            loss = compute_loss(self.cfg.loss, self.model, b, self.weights, stats)
+            return loss if reg is None else loss + reg(b["q"])
         from learners.losses import multistep_loss
 
         q, v = b["q"], b["v"]
-        return multistep_loss(
+        loss = multistep_loss(
             self.model,
             q[:, :, 0],
             v[:, :, 0],
@@ -245,6 +284,7 @@ class Trainer:
             self.weights,
             self.cfg.substeps,
         )
+        return loss if reg is None else loss + reg(q)
 
     def evaluate_loss(self, data: dict[str, torch.Tensor]) -> np.ndarray:
         """Per-seed loss on the whole of ``data`` (no parameter update)."""
@@ -277,6 +317,8 @@ class Trainer:
             leave=False,
         )
         for epoch in bar:
+            for group in self.optimizer.param_groups:
+                group["lr"] = cfg.lr_at(epoch)
             perms = torch.stack([torch.randperm(N, generator=g) for g in self.data_gens])
             total = torch.zeros(self.model.S, dtype=torch.float64)
             for k in range(n_batches):
@@ -317,8 +359,70 @@ class Trainer:
                 self.history["early_stopped"] = self.epoch
                 break
         bar.close()
+        if cfg.refine_iters and not self.history.get("early_stopped"):
+            self._refine()
         self.save()
         return self.history
+
+    # ---- full-batch refinement -------------------------------------------------------------
+    def _make_lbfgs(self) -> StackedLBFGS:
+        params = [p for p in self.model.parameters() if p.requires_grad]
+        self.lbfgs = StackedLBFGS(params, history=self.cfg.refine_history)
+        return self.lbfgs
+
+    def _full_batch_closure(self):
+        """Per-seed loss on the whole training set, gradients accumulated chunk by chunk."""
+        S = self.model.S
+        N = next(iter(self.train_t.values())).shape[0]
+        chunk = min(self.cfg.refine_chunk, N)
+
+        def closure() -> torch.Tensor:
+            self.model.zero_grad(set_to_none=True)
+            total = torch.zeros(S, dtype=torch.float64)
+            for a in range(0, N, chunk):
+                idx = torch.arange(a, min(a + chunk, N)).expand(S, -1)
+                loss = self._loss(self.train_t, idx) * (idx.shape[1] / N)
+                loss.sum().backward()
+                total += loss.detach().double()
+            return total
+
+        return closure
+
+    def _refine(self) -> None:
+        """``refine_iters`` stacked L-BFGS iterations on the full training set (per seed)."""
+        from tqdm import tqdm
+
+        cfg = self.cfg
+        opt = self.lbfgs or self._make_lbfgs()
+        closure = self._full_batch_closure()
+        hist = self.history.setdefault("refine_loss", [])
+        bar = tqdm(
+            range(opt.n_iter, cfg.refine_iters),
+            desc=f"{cfg.model} x{self.model.S} L-BFGS",
+            disable=not cfg.progress,
+            initial=opt.n_iter,
+            total=cfg.refine_iters,
+            leave=False,
+        )
+        for it in bar:
+            loss = opt.step(closure)
+            bad = ~torch.isfinite(loss)
+            if bool(bad.any()):
+                seeds = [cfg.seeds[i] for i in torch.nonzero(bad).flatten().tolist()]
+                raise NonFiniteLossError(
+                    f"non-finite {cfg.loss} loss in L-BFGS refinement iteration {it + 1} for seed(s) "
+                    f"{seeds} of {cfg.model}; the last good checkpoint is kept",
+                    epoch=self.epoch,
+                    seeds=seeds,
+                )
+            hist.append(loss.tolist())
+            bar.set_postfix({"loss": f"{loss.mean().item():.3e}"})
+            if cfg.checkpoint_every and (it + 1) % max(cfg.checkpoint_every, 1) == 0:
+                self.save()
+            if bool(opt.done.all()):
+                break
+        bar.close()
+        self.history["refine_iters_done"] = opt.n_iter
 
 
 def load_trained(path: str | Path, expected_dataset_hash: str | None = None) -> tuple[StackedModel, dict]:

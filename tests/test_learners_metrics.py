@@ -88,6 +88,7 @@ def test_model_prediction_writes_the_contract(tmp_path):
 
     preset = quick_preset(seeds=2)
     preset.epochs = {"character": {"ffnn": 2, "sysid": 1}, "uniform": {"ffnn": 1, "sysid": 1}}
+    preset.refine = {"character": {"ffnn": 3}}
     preset.uniform_samples, preset.uniform_test_samples = 500, 200
     preset.substeps_character = preset.substeps_uniform = 1
     run(tmp_path, preset=preset, models=("ffnn", "sysid"), progress=False, log=lambda *_: None)

@@ -16,6 +16,8 @@ RESUME_TOL = 0.0  # resume is bit-exact
 DELAN_TAU_NMSE = 1e-2  # structured DeLaN after TRAIN_STEPS full-batch steps on 256 noise-free samples
 TRAIN_STEPS = 300
 SEEDS = [3, 5, 7]
+REFINE_GAIN = 10.0  # L-BFGS refinement lowers the held-out tau nMSE of a short Adam run at least this much
+ROSENBROCK_TOL = 1e-8  # stacked L-BFGS reaches the minimiser of shifted Rosenbrock functions
 
 
 def _data(n=48, seed=0):
@@ -236,3 +238,132 @@ def test_multistep_loss_trains_on_trajectory_windows(name):
     tr.run()
     first, last = np.array(tr.history["train_loss"][0]), np.array(tr.history["train_loss"][-1])
     assert (last < 0.5 * first).all()
+
+
+@pytest.mark.parametrize("name", ["delan-structured", "hnn-structured"])
+def test_multistep_loss_warp_adjoints_equal_torch_autograd(name):
+    """The structured models' k-step loss runs in Warp; its loss and weight gradients equal autograd."""
+    from learners.losses import inverse_weights, multistep_loss
+    from learners.registry import build_model
+
+    rng = np.random.default_rng(0)
+    model = build_model(name, 2, [0, 1], width=8, depth=2, continuous=[True, True], dtype=torch.float64)
+    S, B, k = 2, 5, 3
+    q0, v0 = (torch.as_tensor(rng.normal(size=(S, B, 2))) for _ in range(2))
+    tau, qt, vt = (torch.as_tensor(rng.normal(size=(S, B, k, 2))) for _ in range(3))
+    w = {key: torch.as_tensor(v) for key, v in inverse_weights(_data()).items()}
+    grads = []
+    for use_warp in (True, False):
+        model.zero_grad()
+        loss = multistep_loss(model, q0, v0, tau, qt, vt, 0.02, w, substeps=2, use_warp=use_warp)
+        loss.sum().backward()
+        grads.append(
+            (
+                loss.detach(),
+                [torch.zeros_like(p) if p.grad is None else p.grad.clone() for p in model.parameters()],
+            )
+        )
+    (lw, gw), (lt, gt) = grads
+    assert (lw - lt).abs().max().item() < STACK_TOL * max(1.0, lt.abs().max().item())
+    for a, b in zip(gw, gt, strict=True):
+        assert (a - b).abs().max().item() < STACK_TOL * max(1.0, b.abs().max().item())
+
+
+# ---- learning-rate schedules and the stacked L-BFGS refinement -------------------------------------
+@pytest.mark.parametrize("schedule", ["cosine", "exponential"])
+def test_lr_schedule_runs_from_lr_to_lr_min(schedule):
+    cfg = _cfg("ffnn", [0], epochs=11, lr=1e-2, lr_min=1e-4, lr_schedule=schedule)
+    lrs = [cfg.lr_at(e) for e in range(cfg.epochs)]
+    assert lrs[0] == pytest.approx(1e-2) and lrs[-1] == pytest.approx(1e-4)
+    assert all(a > b for a, b in zip(lrs, lrs[1:], strict=False))
+    tr = Trainer(cfg, _data())
+    tr.run()
+    assert tr.optimizer.param_groups[0]["lr"] == pytest.approx(1e-4)
+
+
+def test_unknown_lr_schedule_is_refused():
+    with pytest.raises(ConfigError, match="lr_schedule"):
+        _cfg("ffnn", [0], lr_schedule="linear")
+
+
+def test_stacked_lbfgs_finds_each_seeds_minimum():
+    """Seed s minimises its own shifted Rosenbrock function; all reach their own minimiser."""
+    from learners.lbfgs import StackedLBFGS
+
+    shift = torch.tensor([[1.0, 1.0], [-0.5, 2.0], [2.0, -1.0]], dtype=torch.float64)
+    x = torch.zeros(3, 2, dtype=torch.float64, requires_grad=True)
+
+    def closure():
+        x.grad = None
+        u = x - shift + 1.0  # minimum at u = (1, 1), i.e. x = shift
+        f = (1 - u[:, 0]) ** 2 + 100 * (u[:, 1] - u[:, 0] ** 2) ** 2
+        f.sum().backward()
+        return f
+
+    opt = StackedLBFGS([x], history=10)
+    for _ in range(200):
+        opt.step(closure)
+    assert (x.detach() - shift).abs().max().item() < ROSENBROCK_TOL
+
+
+@pytest.mark.parametrize("name", ["delan-structured", "hnn-structured"])
+def test_refinement_stacked_equals_separate_runs(name):
+    data = _data()
+    stacked = Trainer(_cfg(name, SEEDS, refine_iters=15), data)
+    stacked.run()
+    ps = _params(stacked.model)
+    for i, s in enumerate(SEEDS):
+        alone = Trainer(_cfg(name, [s], refine_iters=15), data)
+        alone.run()
+        for k, v in _params(alone.model).items():
+            if v.dim() == 0 or v.shape[0] != 1 or ps[k].shape[0] != len(SEEDS):
+                continue
+            assert (ps[k][i] - v[0]).abs().max().item() < STACK_TOL, f"{k} of seed {s}"
+
+
+def test_refinement_resume_equals_uninterrupted_run(tmp_path):
+    data = _data()
+    full = Trainer(_cfg("delan-structured", SEEDS, refine_iters=12), data)
+    full.run()
+    part = Trainer(_cfg("delan-structured", SEEDS, refine_iters=5), data, checkpoint_path=tmp_path / "r.ckpt")
+    part.run()
+    resumed = Trainer(
+        _cfg("delan-structured", SEEDS, refine_iters=12), data, checkpoint_path=tmp_path / "r.ckpt"
+    )
+    resumed.resume()
+    resumed.run()
+    for k, v in _params(full.model).items():
+        assert (v - _params(resumed.model)[k]).abs().max().item() <= RESUME_TOL, k
+    assert resumed.history["refine_loss"] == full.history["refine_loss"]
+
+
+def test_refinement_lowers_tau_nmse_far_below_adam():
+    train, test = _data(256, seed=0), _data(256, seed=1)
+    kw = dict(epochs=100, batch_size=256, width=32, lr=1e-2, loss="inverse")
+    adam = Trainer(_cfg("delan-structured", [0], **kw), train)
+    adam.run()
+    refined = Trainer(_cfg("delan-structured", [0], refine_iters=150, **kw), train)
+    refined.run()
+    a = inverse_metrics(adam.model, test)["tau_nmse"][0]
+    r = inverse_metrics(refined.model, test)["tau_nmse"][0]
+    assert r * REFINE_GAIN < a, (a, r)
+
+
+@pytest.mark.parametrize("actuator", ["whitebox", "blackbox"])
+def test_friction_and_actuator_options_train_and_reload(tmp_path, actuator):
+    """Config -> wrapped model -> training (penalty included) -> checkpoint -> the same wrapped model."""
+    import sim
+
+    truth = sim.load_system("pendulum2", damping=False).analytic()
+    data = _data(64)
+    data["tau"] = truth.inverse(data["q"], data["qd"], data["qdd"]) + 0.3 * data["qd"]  # viscous 0.3
+    cfg = _cfg("delan-structured", [0, 1], friction=["viscous"], actuator=actuator, epochs=3)
+    tr = Trainer(cfg, data, checkpoint_path=tmp_path / "f.ckpt")
+    assert tr.model.friction is not None
+    tr.run()
+    model, _ = load_trained(tmp_path / "f.ckpt")
+    q, qd, qdd = (torch.as_tensor(data[k][:8]) for k in ("q", "qd", "qdd"))
+    a = tr.model.inverse_t(q, qd, qdd).detach()
+    b = model.inverse_t(q, qd, qdd).detach()
+    assert (a - b).abs().max().item() <= RESUME_TOL
+    assert type(model) is type(tr.model) and model.config == tr.model.config

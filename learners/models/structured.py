@@ -99,7 +99,21 @@ def _fast_rollout(self, q0, v0, tau, dt: float, substeps: int):
     return torch.where(ok[..., None], x, nan), torch.where(ok[..., None], v, nan), ok
 
 
+def _rollout_with_grad(self, q0, v0, tau, dt: float, substeps: int):
+    """Differentiable RK4 rollout through the Warp kernels and their hand-written adjoints:
+    ``(x, v, valid)`` like :func:`learners.losses.rk4_rollout` (gradients w.r.t. the weights and
+    the inputs), or None without the bridge. States past the first non-finite one are NaN."""
+    wb = _bridge()
+    if wb is None:
+        return None
+    x, v = wb.warp_rollout(self.ref, self._t(q0), self._t(v0), self._t(tau), dt, substeps)
+    ok = torch.isfinite(x).all(-1) & torch.isfinite(v).all(-1)
+    ok = torch.cummin(ok.to(torch.int8), dim=2).values.bool()
+    return x, v, ok
+
+
 _StructuredWrapper.fast_rollout = _fast_rollout
+_StructuredWrapper.rollout_with_grad = _rollout_with_grad
 
 
 class StructuredLagrangian(_StructuredWrapper):
