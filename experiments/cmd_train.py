@@ -89,7 +89,9 @@ def load_arrays(args) -> tuple[dict, dict | None, str]:
             lab = generators.label_samples(sysm, ds["q"], ds["qd"], qdd=ds["qdd"])
             arrays = {**lab, "test": ds["test"]}
         else:
-            arrays = generators.uniform(sysm, args.samples, seed=0).arrays
+            from experiments.model_prediction import UNIFORM_QDD_LIMITS
+
+            arrays = generators.uniform(sysm, args.samples, seed=0, qdd_limits=UNIFORM_QDD_LIMITS).arrays
     vec = {k: np.asarray(arrays[k]) for k in VECTOR_KEYS if k in arrays}
     if "test" in arrays and np.asarray(arrays["test"]).any() and not np.asarray(arrays["test"]).all():
         t = np.asarray(arrays["test"]).astype(bool)

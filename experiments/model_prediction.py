@@ -4,9 +4,9 @@
 ``hnn-structured``, ``hnn-blackbox``, ``ffnn`` and the ``sysid`` baseline) with S seeds stacked on
 
 - the character set (shipped 25 Hz data; train on 17 letters, test on e, q, v), and
-- the uniform set (i.i.d. samples over q in [-pi, pi], |qd| <= (6, 14) rad/s, |tau| <= (5, 3) N m,
-  generated with :func:`sim.generators.uniform`; inverse metrics on a held-out uniform sample, rollouts
-  on the paper's three unactuated test trajectories),
+- the uniform set (i.i.d. samples over q in [-pi, pi], |qd| <= (6, 14) rad/s, |qdd| <= (35, 70)
+  rad/s^2 with tau from inverse dynamics, generated with :func:`sim.generators.uniform`; inverse
+  metrics on a held-out uniform sample, rollouts on the paper's three unactuated test trajectories),
 
 then writes ``metrics.json`` (``{"character": {MODEL: {METRIC: {"mean", "std", "per_seed"}}},
 "uniform": {...}}``), ``run.json`` (settings, timings), ``report.md`` (the table beside the paper's
@@ -16,6 +16,11 @@ Protocol details (deviations from the paper are stated in the report):
 - Targets: ``p = H qd`` and ``pdot = H qdd + Hdot qd`` are recomputed from the ground truth for every
   set (the shipped ``pdot`` is a finite difference that disagrees by up to 0.015), and so are tau and its
   components (identical to the shipped values up to the rounding of the README constants).
+- Uniform sampling box: the paper does not publish it. The velocity box covers its three unactuated
+  test trajectories (|qd| up to 5.3 and 13 rad/s) and the acceleration box their |qdd| (up to 32 and
+  68 rad/s^2). Sampling qdd (tau by inverse dynamics) rather than tau in the actuator box gives tau
+  the spread of the dynamics it has to explain (std 55 / 25 N m); with tau sampled in +-(5, 3) N m,
+  tau is a small residual of H qdd and c (up to 170 N m each) and its nMSE measures little else.
 - Rollouts: torque held per sample (ZOH), RK4 with ``substeps`` per sample; the reference trajectory is
   the true model integrated with the same integrator, so the valid prediction time measures model error,
   not integrator or finite-difference error.
@@ -110,8 +115,14 @@ def quick_preset(seeds: int = 10) -> Preset:
     return Preset(
         "quick",
         seeds,
-        epochs={"character": _per_model(40, ffnn=150), "uniform": _per_model(15, ffnn=40)},
-        refine={"character": _per_model(100), "uniform": _per_model(30)},
+        epochs={
+            "character": _per_model(40, delan_blackbox=15, ffnn=150),
+            "uniform": _per_model(15, delan_blackbox=2, hnn_blackbox=10, ffnn=40),
+        },
+        refine={
+            "character": _per_model(100, delan_blackbox=20, hnn_blackbox=60),
+            "uniform": _per_model(30, delan_blackbox=3, hnn_blackbox=10),
+        },
         lr=1e-2,
         lr_schedule="cosine",
         lr_min=1e-3,
@@ -124,6 +135,7 @@ def quick_preset(seeds: int = 10) -> Preset:
 
 # ---- data -----------------------------------------------------------------------------------------
 KEYS = ("q", "qd", "qdd", "tau", "m", "c", "g", "p", "pdot")
+UNIFORM_QDD_LIMITS = (35.0, 70.0)  # rad/s^2: covers the paper's unactuated uniform test trajectories
 
 
 def _relabel(system, arrays: dict) -> dict:
@@ -161,8 +173,8 @@ def load_data(system, preset: Preset) -> dict:
         dt=float(ch.meta["dt"]),
         substeps=preset.substeps_character,
     )
-    tr = uniform(system, preset.uniform_samples, seed=0).arrays
-    te = uniform(system, preset.uniform_test_samples, seed=1).arrays
+    tr = uniform(system, preset.uniform_samples, seed=0, qdd_limits=UNIFORM_QDD_LIMITS).arrays
+    te = uniform(system, preset.uniform_test_samples, seed=1, qdd_limits=UNIFORM_QDD_LIMITS).arrays
     ut = uniform_test_trajectories()
     traj = []
     for k in np.unique(ut.arrays["traj_id"]):

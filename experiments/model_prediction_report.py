@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -49,7 +50,9 @@ def write_report(path: Path, metrics: dict, preset, timings: dict, wall: float) 
         "the squared joint-angle error exceeds 1e-2 rad² against the true model integrated with the same "
         f"RK4/ZOH protocol (character {preset.substeps_character}, "
         f"uniform {preset.substeps_uniform} substeps); "
-        "Botev VPT uses normalised state error > 0.025.",
+        "Botev VPT uses normalised state error > 0.025. Uniform set: q, qd and qdd sampled uniformly "
+        "(|qd| <= (6, 14) rad/s, |qdd| <= (35, 70) rad/s², covering the paper's unactuated test "
+        "trajectories), tau from inverse dynamics; the paper does not publish its sampling box.",
         "",
         f"Training: Adam (lr {preset.lr:g}, {preset.lr_schedule} to {preset.lr_min:g}, batch "
         f"{preset.batch_size}, weight decay 1e-5), then full-batch stacked L-BFGS iterations (column "
@@ -161,7 +164,8 @@ def write_figures(out: Path, data: dict, raw: dict) -> None:
                         if key == "p" and "p" not in ro:
                             continue
                         y = ro[key][:, b] if key == "energy" else ro[key][:, b, :, j]
-                        with np.errstate(all="ignore"):
+                        with np.errstate(all="ignore"), warnings.catch_warnings():
+                            warnings.simplefilter("ignore", RuntimeWarning)  # all seeds diverged: NaN
                             ym = np.nanmedian(y, axis=0)
                         ax.plot(t, ym, color=colors.get(name), lw=1, label=name)
                     lim = np.nanmax(np.abs(yt)) * 2 + 1e-3

@@ -23,7 +23,9 @@ Each task writes ``OUT/tasks/<task_id>/result.json`` atomically, holding its con
 SHA-256 of its own content; a re-run verifies every result on disk, skips those that are valid and
 recomputes missing or corrupt ones. Tasks are identified by a hash of their config, so a result can
 never be counted twice. Engines: ``local`` (in-process, sequential) and ``ray`` (a local Ray
-instance on loopback, or a running cluster given by ``--address``).
+instance on loopback, or a running cluster given by ``--address``). The Ray engine submits the
+longest tasks first (:func:`experiments.sweep_tasks.estimate_cost`), so unequal tasks do not leave
+one worker idle at the end.
 """
 
 from __future__ import annotations

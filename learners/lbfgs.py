@@ -12,7 +12,8 @@ direction ``d = -H_k g`` by the two-loop recursion over the last ``history`` pai
 and curvature ``g(x + t d).d >= c2 g.d``: double ``t`` while only the curvature condition fails,
 bisect once the Armijo condition has failed); a pair is stored only when
 ``s.y > 1e-10 |s| |y|`` (keeps ``H_k`` positive definite); a seed whose line search fails drops its
-history and takes a steepest-descent step next; a seed stops when ``|g|_inf <= tolerance_grad``.
+history and takes a steepest-descent step next; a seed stops when ``|g|_inf <= tolerance_grad`` or
+after two consecutive failed searches (the loss has reached its round-off floor).
 In practice nearly every iteration accepts ``t = 1`` and costs one forward + backward pass.
 
 Used by :class:`learners.training.Trainer` as the optional full-batch refinement after the paper's
@@ -30,6 +31,7 @@ C1 = 1e-4  # Armijo sufficient-decrease constant
 C2 = 0.9  # weak-Wolfe curvature constant
 CURVATURE_EPS = 1e-10  # store (s, y) only when s.y > eps |s| |y|
 MAX_BACKTRACKS = 12
+MAX_FAILED_SEARCHES = 2  # consecutive failed line searches (round-off floor reached): the seed stops
 
 
 class StackedLBFGS:
@@ -61,6 +63,7 @@ class StackedLBFGS:
         self.grad: torch.Tensor | None = None  # [S, P]
         self.done = torch.zeros(self.S, dtype=torch.bool)
         self.fresh = torch.ones(self.S, dtype=torch.bool)  # no curvature information yet
+        self.fails = torch.zeros(self.S, dtype=torch.long)  # consecutive failed line searches
 
     # ---- flat views -----------------------------------------------------------------------
     def _flat(self) -> torch.Tensor:
@@ -132,6 +135,8 @@ class StackedLBFGS:
         self._assign(x_new)
         if bool(failed.any()):
             self._reset(failed)
+        self.fails = torch.where(failed, self.fails + 1, torch.zeros_like(self.fails))
+        self.done |= self.fails >= MAX_FAILED_SEARCHES
         s, y = x_new - x, g_new - g
         sy = (s * y).sum(1)
         store = active & ~failed & (sy > CURVATURE_EPS * s.norm(dim=1) * y.norm(dim=1))
@@ -179,7 +184,19 @@ class StackedLBFGS:
 
     # ---- checkpoints ----------------------------------------------------------------------
     def state_dict(self) -> dict:
-        keys = ("s_hist", "y_hist", "rho", "gamma", "head", "n_iter", "loss", "grad", "done", "fresh")
+        keys = (
+            "s_hist",
+            "y_hist",
+            "rho",
+            "gamma",
+            "head",
+            "n_iter",
+            "loss",
+            "grad",
+            "done",
+            "fresh",
+            "fails",
+        )
         return {k: getattr(self, k) for k in keys}
 
     def load_state_dict(self, state: dict) -> None:

@@ -303,19 +303,10 @@ class Trainer:
             self.history["epochs_done"] = self.epoch
             self.save()
             return self.history
-        from tqdm import tqdm
-
         N = self.train_t["q"].shape[0]
         bs = min(cfg.batch_size, N)
         n_batches = math.ceil(N / bs)
-        bar = tqdm(
-            range(self.epoch, cfg.epochs),
-            desc=f"{cfg.model} x{self.model.S}",
-            disable=not cfg.progress,
-            initial=self.epoch,
-            total=cfg.epochs,
-            leave=False,
-        )
+        bar = self._bar(self.epoch, cfg.epochs, "")
         for epoch in bar:
             for group in self.optimizer.param_groups:
                 group["lr"] = cfg.lr_at(epoch)
@@ -364,6 +355,19 @@ class Trainer:
         self.save()
         return self.history
 
+    def _bar(self, start: int, total: int, label: str):
+        from tqdm import tqdm
+
+        desc = f"{self.cfg.model} x{self.model.S}{label}"
+        return tqdm(
+            range(start, total),
+            desc=desc,
+            disable=not self.cfg.progress,
+            initial=start,
+            total=total,
+            leave=False,
+        )
+
     # ---- full-batch refinement -------------------------------------------------------------
     def _make_lbfgs(self) -> StackedLBFGS:
         params = [p for p in self.model.parameters() if p.requires_grad]
@@ -390,20 +394,11 @@ class Trainer:
 
     def _refine(self) -> None:
         """``refine_iters`` stacked L-BFGS iterations on the full training set (per seed)."""
-        from tqdm import tqdm
-
         cfg = self.cfg
         opt = self.lbfgs or self._make_lbfgs()
         closure = self._full_batch_closure()
         hist = self.history.setdefault("refine_loss", [])
-        bar = tqdm(
-            range(opt.n_iter, cfg.refine_iters),
-            desc=f"{cfg.model} x{self.model.S} L-BFGS",
-            disable=not cfg.progress,
-            initial=opt.n_iter,
-            total=cfg.refine_iters,
-            leave=False,
-        )
+        bar = self._bar(opt.n_iter, cfg.refine_iters, " L-BFGS")
         for it in bar:
             loss = opt.step(closure)
             bad = ~torch.isfinite(loss)

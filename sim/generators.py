@@ -62,9 +62,12 @@ def _state_box(system) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return lim, system.qd_limits, system.tau_limits
 
 
-def uniform(system, samples: int = 100_000, seed: int = 0) -> Dataset:
+def uniform(system, samples: int = 100_000, seed: int = 0, qdd_limits=None) -> Dataset:
     """i.i.d. samples uniform over the state domain: q in the joint box (±π continuous), qd in
-    ``±qd_limits``, tau in ``±tau_limits`` (0 on passive joints); qdd from forward dynamics."""
+    ``±qd_limits``, and either tau in ``±tau_limits`` (0 on passive joints) with qdd from forward
+    dynamics (the default), or - given ``qdd_limits [n]`` (rad/s^2 or m/s^2) - qdd uniform in
+    ``±qdd_limits`` with tau from inverse dynamics (fully actuated systems only: a passive joint
+    would need a non-zero torque)."""
     if samples <= 0:
         raise DatasetError(f"samples must be positive, got {samples}")
     rng = np.random.default_rng(seed)
@@ -72,9 +75,20 @@ def uniform(system, samples: int = 100_000, seed: int = 0) -> Dataset:
     n = system.n_dof
     q = rng.uniform(qlim[:, 0], qlim[:, 1], (samples, n))
     qd = rng.uniform(-qdlim, qdlim, (samples, n))
-    tau = rng.uniform(-taulim, taulim, (samples, n))
-    arrays = label_samples(system, q, qd, tau=tau)
-    ranges = {"q": qlim.tolist(), "qd": (-qdlim).tolist() + qdlim.tolist(), "tau_abs_max": taulim.tolist()}
+    ranges = {"q": qlim.tolist(), "qd": (-qdlim).tolist() + qdlim.tolist()}
+    if qdd_limits is None:
+        tau = rng.uniform(-taulim, taulim, (samples, n))
+        arrays = label_samples(system, q, qd, tau=tau)
+        ranges["tau_abs_max"] = taulim.tolist()
+    else:
+        qddlim = np.asarray(qdd_limits, dtype=np.float64)
+        if qddlim.shape != (n,) or not np.all(np.isfinite(qddlim) & (qddlim > 0)):
+            raise DatasetError(f"qdd_limits must be {n} positive numbers, got {qdd_limits!r}")
+        if not np.all(system.actuated):
+            raise DatasetError(f"{system.name} has passive joints: sample tau, not qdd")
+        qdd = rng.uniform(-qddlim, qddlim, (samples, n))
+        arrays = label_samples(system, q, qd, qdd=qdd)
+        ranges["qdd_abs_max"] = qddlim.tolist()
     return Dataset(arrays, _meta(system, "uniform", seed, None, "train", ranges=ranges))
 
 

@@ -199,12 +199,21 @@ def test_cli_train_then_evaluate(tmp_path, capsys):
         "--seeds",
         "2",
         "--epochs",
-        "1",
+        "2",
+        "--lr-schedule",
+        "cosine",
+        "--lr-min",
+        "1e-4",
+        "--refine-iters",
+        "2",
         "--out",
         str(out),
     ]
     assert main(args + ["--no-progress"]) == 0
     assert (out / "model.ckpt").is_file()
+    ck = load_checkpoint(out / "model.ckpt")
+    assert ck["config"]["refine_iters"] == 2 and ck["config"]["lr_schedule"] == "cosine"
+    assert len(ck["history"]["refine_loss"]) == 2
     assert (
         main(
             ["evaluate", str(out / "model.ckpt"), "--dataset", "character", "--out", str(tmp_path / "m.json")]

@@ -50,6 +50,25 @@ def test_uniform_set_labels_are_consistent(pendulum):
     assert rel_err(np.einsum("bij,bj->bi", ds["H"], ds["qd"]), ds["p"]) < 1e-12
 
 
+def test_uniform_set_sampled_in_acceleration_has_inverse_dynamics_torque(pendulum):
+    lim = np.array([35.0, 70.0])
+    ds = uniform(pendulum, samples=5_000, seed=3, qdd_limits=lim)
+    assert np.all(np.abs(ds["qdd"]) <= lim) and np.allclose(np.abs(ds["qdd"]).max(0), lim, rtol=1e-2)
+    assert rel_err(pendulum.inverse(ds["q"], ds["qd"], ds["qdd"]), ds["tau"]) < LABEL_REL_TOL
+    assert ds.meta["ranges"]["qdd_abs_max"] == lim.tolist()
+
+
+@pytest.mark.parametrize("limits", [[35.0], [35.0, -1.0], [35.0, np.nan]])
+def test_uniform_set_refuses_bad_acceleration_limits(pendulum, limits):
+    with pytest.raises(DatasetError, match="qdd_limits"):
+        uniform(pendulum, samples=10, qdd_limits=limits)
+
+
+def test_uniform_set_in_acceleration_refuses_passive_joints():
+    with pytest.raises(DatasetError, match="passive"):
+        uniform(sim.load_system("cartpole"), samples=10, qdd_limits=[1.0, 1.0])
+
+
 def test_uniform_set_pdot_matches_finite_difference_of_momentum(pendulum):
     """pdot = d/dt (H qd) along the sampled state's own motion (qd, qdd)."""
     ds = uniform(pendulum, samples=256, seed=4)

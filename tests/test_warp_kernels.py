@@ -18,7 +18,7 @@ from learners.reference import (
 )
 from learners.reference import rollout as ref_rollout
 from warp_kernels.errors import KernelShapeError
-from warp_kernels.rollout import rollout, rollout_vjp
+from warp_kernels.rollout import rollout, rollout_closed_loop, rollout_vjp
 from warp_kernels.structured import StructuredModel
 
 TOL_F64 = 1e-10  # absolute, float64 kernels vs float64 reference
@@ -275,6 +275,47 @@ def test_energy_is_conserved_to_fourth_order_along_rk4(kind: str) -> None:
     assert errors[-1] < 1e-6
     for order in orders:
         assert ORDER_RANGE[0] <= order <= ORDER_RANGE[1], (errors, orders)
+
+
+@pytest.mark.parametrize(("kind", "substeps"), [("lagrangian", 1), ("hamiltonian", 3)])
+def test_closed_loop_rollout_replaying_torques_equals_open_loop(kind: str, substeps: int) -> None:
+    _, wm = _pair(_spec(2, "tanh"), kind)
+    x0, v0, tau = _traj_inputs(2, 5, 6, 2, seed=14)
+    xs, vs = rollout(wm, _W(x0), _W(v0), _W(tau), 0.01, substeps)
+    seen = []
+
+    def replay(t, x, v, u_out):
+        seen.append(_T(x))
+        u_out.assign(tau[:, :, t].contiguous().numpy())
+
+    xc, vc, uc = rollout_closed_loop(wm, _W(x0), _W(v0), replay, 6, 0.01, substeps)
+    assert torch.equal(_T(xc), _T(xs)) and torch.equal(_T(vc), _T(vs)) and torch.equal(_T(uc), tau)
+    assert all(torch.equal(a, _T(xs)[:, :, t]) for t, a in enumerate(seen))  # state at each step start
+
+
+def test_closed_loop_damping_controller_dissipates_energy() -> None:
+    """u = -k qd removes energy every step (-k |qd|^2 power); with k = 0 energy is conserved."""
+    spec = _spec(2, "softplus", width=16)
+    params = init_params(spec, [5], torch.float64)
+    wm = StructuredModel(spec, {k: _W(v) for k, v in params.items()}, "lagrangian")
+    x0, v0, _ = _traj_inputs(1, 8, 1, 2, seed=15)
+
+    def total_energy(xs, vs):
+        S, B, T1, n = xs.shape
+        T, V = wm.energy(_W(_T(xs).reshape(S, B * T1, n)), _W(_T(vs).reshape(S, B * T1, n)))
+        return (_T(T) + _T(V)).reshape(S, B, T1)
+
+    for k in (0.0, 2.0):
+
+        def damper(t, x, v, u_out, k=k):
+            u_out.assign(-k * _T(v).numpy())
+
+        xs, vs, _ = rollout_closed_loop(wm, _W(x0), _W(v0), damper, 100, 0.005)
+        e = total_energy(xs, vs)
+        if k == 0.0:
+            assert (e - e[..., :1]).abs().max().item() < 1e-6
+        else:
+            assert (e[..., 1:] - e[..., :-1]).max().item() < 1e-9 and (e[..., -1] < e[..., 0] - 1e-3).all()
 
 
 @pytest.mark.parametrize("kind", ["lagrangian", "hamiltonian"])

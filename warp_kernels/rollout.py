@@ -5,6 +5,10 @@ each step split into ``substeps`` equal sub-steps, and writes the trajectory
 ``(x [S, B, T+1, n], v [S, B, T+1, n])`` — (q, qd) for DeLaN, (q, p) for HNN. One launch per RK4
 stage (network layers, dynamics, axpy): no state is carried across an in-kernel loop.
 
+``rollout_closed_loop`` is the same integrator with the torque chosen by a controller from the state at
+the start of each step (sample-and-hold, like a digital controller), for testing controllers against
+a learned model; forward only.
+
 ``rollout_vjp`` back-propagates adjoints of the whole trajectory to the initial state, the torques
 and (accumulated into ``model.grads``) every weight. It recomputes each step's stages from the
 stored trajectory (checkpointing at step boundaries) and runs the hand-written adjoint kernels in
@@ -13,6 +17,7 @@ reverse: reverse mode over the forward-mode Jacobians of the network, i.e. exact
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import warp as wp
@@ -196,6 +201,55 @@ def rollout(
         wp.copy(xs[:, :, t + 1], xa)
         wp.copy(vs[:, :, t + 1], va)
     return xs, vs
+
+
+Controller = Callable[[int, wp.array, wp.array, wp.array], None]
+
+
+def rollout_closed_loop(
+    model: StructuredModel,
+    x0: wp.array,
+    v0: wp.array,
+    controller: Controller,
+    steps: int,
+    dt: float,
+    substeps: int = 1,
+    method: str = "rk4",
+) -> tuple[wp.array, wp.array, wp.array]:
+    """Integrate ``steps`` steps with torque from ``controller(t, x, v, u_out)``.
+
+    At the start of step ``t`` the controller reads the state ``x, v [S, B, n]`` (views of the
+    trajectory; do not write them) and writes the torque into ``u_out [S, B, n]`` (a Warp kernel or
+    ``u_out.assign(numpy)``); the torque is held over the step's ``substeps``. Returns
+    ``(x, v)`` each ``[S, B, T+1, n]`` and the applied torques ``u [S, B, T, n]``. With a
+    controller that replays a fixed torque sequence this is exactly :func:`rollout`.
+    """
+    if steps < 1:
+        raise KernelShapeError(f"steps must be >= 1, got {steps}")
+    b = model.check_state("x0", x0)
+    model.check_state("v0", v0, b)
+    s, n = model.n_seeds, model.n_dof
+    us = wp.zeros((s, b, steps, n), dtype=model.scalar, device=model.device)
+    _check(model, x0, v0, us, substeps, method)
+    xs = wp.zeros((s, b, steps + 1, n), dtype=model.scalar, device=model.device)
+    vs = wp.zeros((s, b, steps + 1, n), dtype=model.scalar, device=model.device)
+    wp.copy(xs[:, :, 0], x0)
+    wp.copy(vs[:, :, 0], v0)
+    stepper = _Stepper(model, b, method)
+    h = dt / substeps
+    xa, va, xb, vb, u = stepper.z(), stepper.z(), stepper.z(), stepper.z(), stepper.z()
+    for t in range(steps):
+        wp.copy(xa, xs[:, :, t])
+        wp.copy(va, vs[:, :, t])
+        controller(t, xa, va, u)
+        check_array("u_out", u, (s, b, n), model.scalar)
+        wp.copy(us[:, :, t], u)
+        for _ in range(substeps):
+            stepper.step(xa, va, u, h, xb, vb, keep=False)
+            xa, xb, va, vb = xb, xa, vb, va
+        wp.copy(xs[:, :, t + 1], xa)
+        wp.copy(vs[:, :, t + 1], va)
+    return xs, vs, us
 
 
 def rollout_vjp(
