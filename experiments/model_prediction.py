@@ -121,7 +121,7 @@ def quick_preset(seeds: int = 10) -> Preset:
         },
         refine={
             "character": _per_model(100, delan_blackbox=20, hnn_blackbox=60),
-            "uniform": _per_model(30, delan_blackbox=3, hnn_blackbox=10),
+            "uniform": _per_model(30, delan_blackbox=0, hnn_blackbox=10),
         },
         lr=1e-2,
         lr_schedule="cosine",
