@@ -97,11 +97,10 @@ def write_report(path: Path, metrics: dict, preset, timings: dict, wall: float) 
             if s in m and b in m:
                 ok = mean(s, "tau_nmse") < mean(b, "tau_nmse")
                 lines.append(f"- [{ds}] {s} beats {b} on τ nMSE: {'yes' if ok else 'NO'}")
-    lines += [
-        "",
-        "Figures: `fig_inverse_character.png`, `fig_rollout_uniform.png`, `fig_rollout_character.png`.",
-        "",
+    figs = (["fig_inverse_character.png"] if "character" in metrics else []) + [
+        f"fig_rollout_{ds}.png" for ds in metrics
     ]
+    lines += ["", "Figures: " + ", ".join(f"`{f}`" for f in figs) + ".", ""]
     path.write_text("\n".join(lines))
 
 

@@ -1,4 +1,5 @@
-"""Gather a sweep's task records into ``results.json`` and ``report.md`` (mean ± std over seeds)."""
+"""Gather a sweep's task records into ``results.json``, ``report.md`` (mean ± std over seeds) and
+``fig_sweep.png`` (the paper's bar layout: tau nMSE on a log axis and VPT per cell, error bars over seeds)."""
 
 from __future__ import annotations
 
@@ -69,9 +70,46 @@ def write_report(out: Path, records: list[dict], failed: dict[str, str], title: 
             lines.append("| " + " | ".join([*key[:3], key[3] or "—", str(n_seeds), *cells]) + " |")
     if failed:
         lines += ["", "## Failed tasks", ""] + [f"- `{tid}`: {err}" for tid, err in sorted(failed.items())]
+    fig = write_figure(out / "fig_sweep.png", table)
+    if fig is not None:
+        lines += ["", f"![{fig.name}]({fig.name})"]
     wall = [r.get("wall_s", math.nan) for r in records]
     if wall:
         lines += ["", f"Task wall time: total {np.nansum(wall):.1f} s, max {np.nanmax(wall):.1f} s."]
     report = out / "report.md"
     report.write_text("\n".join(lines) + "\n")
     return results, report
+
+
+FIGURE_METRICS = (("tau_nmse", "τ nMSE", True), ("vpt_s", "VPT [s]", False))
+
+
+def write_figure(path: Path, table: dict) -> Path | None:
+    """Bars of tau nMSE (log) and VPT per (system, data set, model, hyper-parameters), mean ± std over
+    seeds; None (no file) when no cell holds either metric."""
+    keys = [k for k in sorted(table) if any(m in table[k] for m, _, _ in FIGURE_METRICS)]
+    if not keys:
+        return None
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    labels = [" / ".join(x for x in (k[2], k[3], k[1]) if x) for k in keys]
+    fig, axes = plt.subplots(1, len(FIGURE_METRICS), figsize=(5 + 0.5 * len(keys), 4), squeeze=False)
+    for ax, (metric, title, log) in zip(axes[0], FIGURE_METRICS, strict=True):
+        stats = []
+        for k in keys:
+            a = np.asarray(table[k].get(metric, []), dtype=float)
+            a = a[np.isfinite(a)]
+            stats.append((a.mean(), a.std()) if a.size else (np.nan, 0.0))
+        mean, std = (np.array(v) for v in zip(*stats, strict=True))
+        ax.bar(range(len(keys)), mean, yerr=std, capsize=3, color="tab:blue", alpha=0.8)
+        ax.set_xticks(range(len(keys)), labels, rotation=60, ha="right", fontsize=7)
+        ax.set_title(title)
+        if log and np.any(mean > 0):
+            ax.set_yscale("log")
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    return path

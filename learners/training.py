@@ -7,6 +7,12 @@ initialised from ``Generator(seed_s)`` and shuffles its data with its own genera
 
 Defaults follow the paper's hyper-parameter table (:data:`SYSTEM_DEFAULTS`); any field of
 :class:`TrainConfig` can come from a TOML file (``[train]`` table or top level) and CLI overrides.
+
+Optional extras: a learning-rate schedule (``lr_schedule``: cosine or exponential decay to ``lr_min``,
+a pure function of the epoch), a full-batch refinement of ``refine_iters`` stacked L-BFGS iterations
+after the Adam epochs (:mod:`learners.lbfgs`; seeds stay independent, its state is checkpointed),
+and friction / actuator models around the physics model (``friction``, ``actuator``;
+:mod:`learners.models.actuation`, whose black-box actuator penalty is added to the loss).
 """
 
 from __future__ import annotations

@@ -79,6 +79,19 @@ def test_rerun_does_no_work_and_a_corrupt_result_is_recomputed(tmp_path):
     assert metrics_by_task(repaired.records) == metrics_by_task(first.records)
 
 
+def test_report_has_the_table_and_the_figure(tmp_path):
+    from experiments.sweep_report import write_report
+
+    cfg = load_sweep_config(write(tmp_path, SYSID_SWEEP))
+    outcome = run_sweep(cfg, tmp_path / "out")
+    results, report = write_report(tmp_path / "out", outcome.records, outcome.failed, cfg.name)
+    text = report.read_text()
+    assert "| pendulum2 | character | sysid | — | 4 |" in text  # two seed groups of two seeds
+    assert "![fig_sweep.png](fig_sweep.png)" in text
+    assert (tmp_path / "out" / "fig_sweep.png").stat().st_size > 1000
+    assert len(json.loads(results.read_text())) == 2
+
+
 @pytest.mark.parametrize(
     ("text", "message"),
     [
