@@ -100,7 +100,9 @@ def full_preset(seeds: int = 10) -> Preset:
         seeds,
         epochs={"character": _per_model(300, delan_blackbox=150), "uniform": _per_model(150)},
         refine={
-            "character": _per_model(3000, delan_blackbox=500, hnn_blackbox=1500, ffnn=2000),
+            "character": _per_model(
+                3000, hnn_structured=6000, delan_blackbox=500, hnn_blackbox=1500, ffnn=2000
+            ),
             "uniform": _per_model(0),
         },
         lr=3e-3,
