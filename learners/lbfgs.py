@@ -119,8 +119,6 @@ class StackedLBFGS:
         if not bool(active.any()):
             return f.clone()
         d = self._direction(g)
-        first = self.fresh
-        t = torch.where(first, (1.0 / g.abs().sum(1).clamp_min(1e-300)).clamp(max=1.0), torch.ones_like(f))
         gd = (g * d).sum(1)
         # not a descent direction (numerical trouble): restart that seed from steepest descent
         bad = active & ~(gd < 0)
@@ -128,7 +126,9 @@ class StackedLBFGS:
             self._reset(bad)
             d = torch.where(bad[:, None], -g, d)
             gd = (g * d).sum(1)
-            t = torch.where(bad, (1.0 / g.abs().sum(1).clamp_min(1e-300)).clamp(max=1.0), t)
+        # a seed without curvature information takes a first step of length min(1, 1 / |g|_1)
+        first_step = (1.0 / g.abs().sum(1).clamp_min(1e-300)).clamp(max=1.0)
+        t = torch.where(self.fresh, first_step, torch.ones_like(f))
         f_new, g_new, t = self._wolfe_search(closure, x, d, f, g, gd, t, active)
         failed = active & (t == 0)
         x_new = x + t[:, None] * d

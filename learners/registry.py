@@ -64,11 +64,8 @@ def build_model(name: str, n_dof: int, seeds: Sequence[int], **options) -> Stack
     else:  # any system sim.load_system knows: the kinematic tree of its Newton model
         from learners.sysid_tree import tree_from_system
 
-        if friction is None:  # default: viscous columns where the system has damping
-            import sim
-
-            friction = bool(sim.load_system(system).damping.any())
-        description = tree_from_system(system, friction=bool(friction))
+        # default (friction None): viscous columns where the system has damping
+        description = tree_from_system(system, friction=None if friction is None else bool(friction))
         theta0 = description.theta0
     if description.n_dof != n_dof:
         raise ConfigError(f"sysid: system {system!r} has {description.n_dof} DoF, not {n_dof}")

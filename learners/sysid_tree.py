@@ -501,16 +501,19 @@ def tree_from_model(
 
 
 def tree_from_system(
-    name_or_path: str | Path, *, armature: bool = True, friction: bool = False
+    name_or_path: str | Path, *, armature: bool = True, friction: bool | None = False
 ) -> KinematicTree:
     """The tree of a system ``sim.load_system`` knows (a registered name or a robot file).
 
-    theta0's friction entries are the system's nominal viscous damping. Raises
+    theta0's friction entries are the system's nominal viscous damping; ``friction=None`` adds them
+    where the system has damping. Raises
     :class:`sim.errors.UnknownSystemError` for an unknown name.
     """
     import sim
 
     system = sim.load_system(name_or_path)
+    if friction is None:
+        friction = bool(system.damping.any())
     model = system.spec.build().finalize(device="cpu")
     return tree_from_model(
         model, system.name, armature=armature, friction=friction, damping=system.spec.damping

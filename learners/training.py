@@ -418,7 +418,7 @@ class Trainer:
                 )
             hist.append(loss.tolist())
             bar.set_postfix({"loss": f"{loss.mean().item():.3e}"})
-            if cfg.checkpoint_every and (it + 1) % max(cfg.checkpoint_every, 1) == 0:
+            if cfg.checkpoint_every and (it + 1) % cfg.checkpoint_every == 0:
                 self.save()
             if bool(opt.done.all()):
                 break

@@ -186,21 +186,27 @@ def rollout(
     wp.copy(xs[:, :, 0], x0)
     wp.copy(vs[:, :, 0], v0)
     stepper = _Stepper(model, b, method)
-    h = dt / substeps
-    xa, va, xb, vb = stepper.z(), stepper.z(), stepper.z(), stepper.z()
+    work = [stepper.z() for _ in range(4)]
     for t in range(t_steps):
-        u = tau[:, :, t]
-        if substeps == 1:  # straight from one trajectory slice to the next (strided views)
-            stepper.step(xs[:, :, t], vs[:, :, t], u, h, xs[:, :, t + 1], vs[:, :, t + 1], keep=False)
-            continue
-        wp.copy(xa, xs[:, :, t])
-        wp.copy(va, vs[:, :, t])
-        for _ in range(substeps):
-            stepper.step(xa, va, u, h, xb, vb, keep=False)
-            xa, xb, va, vb = xb, xa, vb, va
-        wp.copy(xs[:, :, t + 1], xa)
-        wp.copy(vs[:, :, t + 1], va)
+        _advance(stepper, xs, vs, t, tau[:, :, t], dt, substeps, work)
     return xs, vs
+
+
+def _advance(stepper: _Stepper, xs, vs, t: int, u, dt: float, substeps: int, work: list) -> None:
+    """Trajectory step t -> t + 1 (``xs, vs [S, B, T+1, n]``) in ``substeps`` forward-only sub-steps
+    with torque ``u`` held; ``work`` holds four scratch states."""
+    h = dt / substeps
+    if substeps == 1:  # straight from one trajectory slice to the next (strided views)
+        stepper.step(xs[:, :, t], vs[:, :, t], u, h, xs[:, :, t + 1], vs[:, :, t + 1], keep=False)
+        return
+    xa, va, xb, vb = work
+    wp.copy(xa, xs[:, :, t])
+    wp.copy(va, vs[:, :, t])
+    for _ in range(substeps):
+        stepper.step(xa, va, u, h, xb, vb, keep=False)
+        xa, xb, va, vb = xb, xa, vb, va
+    wp.copy(xs[:, :, t + 1], xa)
+    wp.copy(vs[:, :, t + 1], va)
 
 
 Controller = Callable[[int, wp.array, wp.array, wp.array], None]
@@ -218,8 +224,8 @@ def rollout_closed_loop(
 ) -> tuple[wp.array, wp.array, wp.array]:
     """Integrate ``steps`` steps with torque from ``controller(t, x, v, u_out)``.
 
-    At the start of step ``t`` the controller reads the state ``x, v [S, B, n]`` (views of the
-    trajectory; do not write them) and writes the torque into ``u_out [S, B, n]`` (a Warp kernel or
+    At the start of step ``t`` the controller reads the state ``x, v [S, B, n]`` (copies of the
+    trajectory's step t) and writes the torque into ``u_out [S, B, n]`` (a Warp kernel or
     ``u_out.assign(numpy)``); the torque is held over the step's ``substeps``. Returns
     ``(x, v)`` each ``[S, B, T+1, n]`` and the applied torques ``u [S, B, T, n]``. With a
     controller that replays a fixed torque sequence this is exactly :func:`rollout`.
@@ -236,19 +242,15 @@ def rollout_closed_loop(
     wp.copy(xs[:, :, 0], x0)
     wp.copy(vs[:, :, 0], v0)
     stepper = _Stepper(model, b, method)
-    h = dt / substeps
-    xa, va, xb, vb, u = stepper.z(), stepper.z(), stepper.z(), stepper.z(), stepper.z()
+    work = [stepper.z() for _ in range(4)]
+    x, v, u = stepper.z(), stepper.z(), stepper.z()  # what the controller sees and writes
     for t in range(steps):
-        wp.copy(xa, xs[:, :, t])
-        wp.copy(va, vs[:, :, t])
-        controller(t, xa, va, u)
+        wp.copy(x, xs[:, :, t])
+        wp.copy(v, vs[:, :, t])
+        controller(t, x, v, u)
         check_array("u_out", u, (s, b, n), model.scalar)
         wp.copy(us[:, :, t], u)
-        for _ in range(substeps):
-            stepper.step(xa, va, u, h, xb, vb, keep=False)
-            xa, xb, va, vb = xb, xa, vb, va
-        wp.copy(xs[:, :, t + 1], xa)
-        wp.copy(vs[:, :, t + 1], va)
+        _advance(stepper, xs, vs, t, u, dt, substeps, work)
     return xs, vs, us
 
 

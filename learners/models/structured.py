@@ -86,23 +86,10 @@ def _bridge():
     return warp_bridge
 
 
-def _fast_rollout(self, q0, v0, tau, dt: float, substeps: int):
-    """RK4 rollout through :func:`learners.warp_bridge.warp_rollout` (no gradients needed here):
-    ``(x, v, valid)`` like :func:`learners.losses.rk4_rollout`, or None without the bridge."""
-    wb = _bridge()
-    if wb is None:
-        return None
-    x, v = wb.warp_rollout(self.ref, q0.contiguous(), v0.contiguous(), tau.contiguous(), dt, substeps)
-    ok = torch.isfinite(x).all(-1) & torch.isfinite(v).all(-1)
-    ok = torch.cummin(ok.to(torch.int8), dim=2).values.bool()
-    nan = torch.full_like(x, float("nan"))
-    return torch.where(ok[..., None], x, nan), torch.where(ok[..., None], v, nan), ok
-
-
 def _rollout_with_grad(self, q0, v0, tau, dt: float, substeps: int):
     """Differentiable RK4 rollout through the Warp kernels and their hand-written adjoints:
     ``(x, v, valid)`` like :func:`learners.losses.rk4_rollout` (gradients w.r.t. the weights and
-    the inputs), or None without the bridge. States past the first non-finite one are NaN."""
+    the inputs), or None without the bridge. ``valid`` turns False from the first non-finite state."""
     wb = _bridge()
     if wb is None:
         return None
@@ -110,6 +97,16 @@ def _rollout_with_grad(self, q0, v0, tau, dt: float, substeps: int):
     ok = torch.isfinite(x).all(-1) & torch.isfinite(v).all(-1)
     ok = torch.cummin(ok.to(torch.int8), dim=2).values.bool()
     return x, v, ok
+
+
+def _fast_rollout(self, q0, v0, tau, dt: float, substeps: int):
+    """:func:`_rollout_with_grad` for evaluation: states past the first non-finite one are NaN."""
+    out = _rollout_with_grad(self, q0, v0, tau, dt, substeps)
+    if out is None:
+        return None
+    x, v, ok = out
+    nan = torch.full_like(x, float("nan"))
+    return torch.where(ok[..., None], x, nan), torch.where(ok[..., None], v, nan), ok
 
 
 _StructuredWrapper.fast_rollout = _fast_rollout
