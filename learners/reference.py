@@ -183,26 +183,11 @@ class _StructuredBase(nn.Module):
             (g,) = torch.autograd.grad(v.sum(), qv, create_graph=True)
         return g
 
-
-def _directional(y: torch.Tensor, q: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
-    """Per-sample Jacobian-vector product (dy/dq) v by the double-backward trick (pure reverse mode)."""
-    u = torch.zeros_like(y, requires_grad=True)
-    (gq,) = torch.autograd.grad(y, q, grad_outputs=u, create_graph=True)
-    (jv,) = torch.autograd.grad(gq, u, grad_outputs=v, create_graph=True)
-    return jv
-
-
-class StructuredLagrangianRef(_StructuredBase):
-    """Structured DeLaN: H(q) = L L^T + eps I, V(q); tau = H qdd + c + g. States [S, B, n]."""
-
-    def mass_matrix(self, q: torch.Tensor) -> torch.Tensor:
-        """H(q) [S, B, n, n]."""
-        return self._pd_matrix(q)
-
     def decomposition(
         self, q: torch.Tensor, qd: torch.Tensor, qdd: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """(H qdd, c, g), each [S, B, n]; their sum is the inverse-model torque."""
+        """(H qdd, c, g), each [S, B, n], from H = ``mass_matrix`` and V by autograd:
+        c = dH/dt qd - 1/2 d(qd^T H qd)/dq, g = dV/dq; their sum is the inverse-model torque."""
         _check_state(self.spec, "qd", qd, self.n_seeds)
         _check_state(self.spec, "qdd", qdd, self.n_seeds)
         with torch.enable_grad():
@@ -221,6 +206,22 @@ class StructuredLagrangianRef(_StructuredBase):
     def coriolis(self, q: torch.Tensor, qd: torch.Tensor) -> torch.Tensor:
         """c(q, qd) [S, B, n]."""
         return self.decomposition(q, qd, torch.zeros_like(qd))[1]
+
+
+def _directional(y: torch.Tensor, q: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    """Per-sample Jacobian-vector product (dy/dq) v by the double-backward trick (pure reverse mode)."""
+    u = torch.zeros_like(y, requires_grad=True)
+    (gq,) = torch.autograd.grad(y, q, grad_outputs=u, create_graph=True)
+    (jv,) = torch.autograd.grad(gq, u, grad_outputs=v, create_graph=True)
+    return jv
+
+
+class StructuredLagrangianRef(_StructuredBase):
+    """Structured DeLaN: H(q) = L L^T + eps I, V(q); tau = H qdd + c + g. States [S, B, n]."""
+
+    def mass_matrix(self, q: torch.Tensor) -> torch.Tensor:
+        """H(q) [S, B, n, n]."""
+        return self._pd_matrix(q)
 
     def inverse(self, q: torch.Tensor, qd: torch.Tensor, qdd: torch.Tensor) -> torch.Tensor:
         """tau = H qdd + c + g [S, B, n]."""

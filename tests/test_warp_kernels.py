@@ -117,6 +117,32 @@ def test_hamiltonian_quantities_match_reference(n: int, act: str, dt: str) -> No
 
 
 @pytest.mark.parametrize(
+    ("n", "act", "dt"),
+    [(1, "tanh", "f64"), (2, "softplus", "f32"), (4, "tanh", "f64"), (7, "softplus", "f64")],
+)
+def test_hamiltonian_decomposition_matches_reference(n: int, act: str, dt: str) -> None:
+    """H qdd, c, g of the structured HNN in the Lagrangian form (H = inverse of the predicted H^-1)
+    equal the autograd reference; their sum is the HNN inverse model at p = H qd, pdot = d(H qd)/dt."""
+    dtype = torch.float32 if dt == "f32" else torch.float64
+    spec = _spec(n, act, shared=n % 2 == 0)
+    ref, wm = _pair(spec, "hamiltonian", dtype)
+    q, qd, qdd = _states(2, 5, n, seed=2)
+    c = lambda t: _W(t.to(dtype))  # noqa: E731
+    want = ref.decomposition(q, qd, qdd)
+    got = wm.decomposition(c(q), c(qd), c(qdd))
+    for a, b in zip(got, (*want, sum(want)), strict=True):
+        _close(_T(a), b, dtype)
+    with torch.enable_grad():  # tau from Hamilton's equations: pdot = dH/dt qd + H qdd
+        qv = q.clone().requires_grad_(True)
+        p = torch.einsum("sbij,sbj->sbi", ref.mass_matrix(qv), qd)
+        u = torch.zeros_like(p, requires_grad=True)
+        (gq,) = torch.autograd.grad(p, qv, grad_outputs=u, create_graph=True)
+        (pdot_v,) = torch.autograd.grad(gq, u, grad_outputs=qd)
+    pdot = pdot_v + torch.einsum("sbij,sbj->sbi", ref.mass_matrix(q), qdd)
+    _close(_T(got[3]), ref.inverse(q, p.detach(), pdot), dtype)
+
+
+@pytest.mark.parametrize(
     ("depth", "b", "shared"),
     [(3, 6, True), (1, 6, False), (2, 70, True), (2, 70, False)],
 )
@@ -173,6 +199,23 @@ def test_inverse_vjp_matches_autograd(kind: str, n: int, act: str) -> None:
     out = [wp.zeros((2, 4, n), dtype=wp.float64) for _ in range(3)]
     wm.inverse_vjp(_W(q), _W(v), _W(a), _W(adj_tau), *out)
     _assert_grads([_T(x) for x in out] + [_T(wm.grads[k]) for k in names], want)
+
+
+@pytest.mark.parametrize("kind", ["lagrangian", "hamiltonian"])
+@pytest.mark.parametrize(
+    ("n", "act", "shared"), [(1, "tanh", True), (2, "softplus", False), (7, "softplus", True)]
+)
+def test_energy_vjp_matches_autograd(kind: str, n: int, act: str, shared: bool) -> None:
+    ref, wm = _pair(_spec(n, act, shared), kind)
+    q, v, _ = (t.requires_grad_(True) for t in _states(2, 4, n, seed=7))
+    gen = torch.Generator().manual_seed(8)
+    adj_t, adj_pot = (torch.randn(2, 4, generator=gen, dtype=torch.float64) for _ in range(2))
+    kin, pot = ref.energy(q, v)
+    names = param_names(ref.spec)
+    want = _autograd((kin * adj_t).sum() + (pot * adj_pot).sum(), [q, v] + [ref.params[k] for k in names])
+    out = [wp.zeros((2, 4, n), dtype=wp.float64) for _ in range(2)]
+    wm.energy_vjp(_W(q), _W(v), _W(adj_t), _W(adj_pot), *out)
+    _assert_grads([_T(a) for a in out] + [_T(wm.grads[k]) for k in names], want)
 
 
 # --------------------------------------------------------------------------- rollouts

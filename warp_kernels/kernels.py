@@ -687,6 +687,83 @@ def ham_forward_bwd_kernel(
         adj_vjz_out[s, b, i, v_row] = adj_vjz_out[s, b, i, v_row] + zero - ai
 
 
+@wp.kernel
+def ham_decomposition_kernel(
+    lz_in: wp.array3d(dtype=Any),
+    ljz_in: wp.array4d(dtype=Any),
+    vjz_in: wp.array4d(dtype=Any),
+    v_row: int,
+    hyper_in: wp.array(dtype=Any),
+    qd_in: wp.array3d(dtype=Any),
+    qdd_in: wp.array3d(dtype=Any),
+    ld_ws: wp.array4d(dtype=Any),
+    ch_ws: wp.array4d(dtype=Any),
+    vec_ws: wp.array4d(dtype=Any),
+    hqdd_out: wp.array3d(dtype=Any),
+    c_out: wp.array3d(dtype=Any),
+    g_out: wp.array3d(dtype=Any),
+    tau_out: wp.array3d(dtype=Any),
+):
+    """Lagrangian decomposition tau = H qdd + c + g of the structured Hamiltonian, H = (L L^T + eps I)^-1,
+    each [S, B, n]; thread per (s, b).
+
+    With p = H qd and Ld = sum_k dL/dq_k qd_k: c = -H (Ld L^T p + L Ld^T p) + y, where
+    y_k = p^T dL/dq_k L^T p = 1/2 p^T dH^-1/dq_k p (H-dot qd = -H (d/dt H^-1) p; -1/2 qd^T dH/dq_k qd = y_k).
+    vec_ws rows: 0 p, 1 H qdd, 2 u = L^T p, 3 w = Ld^T p, 4 -H (Ld u + L w)."""
+    s, b = wp.tid()
+    n = qd_in.shape[2]
+    alpha = hyper_in[0]
+    eps = hyper_in[1]
+    _chol_factor_h(lz_in, s, b, n, alpha, eps, ch_ws)
+    for i in range(n):
+        vec_ws[s, b, 0, i] = qd_in[s, b, i]
+        vec_ws[s, b, 1, i] = qdd_in[s, b, i]
+    _chol_solve_row(ch_ws, s, b, n, vec_ws, 0)
+    _chol_solve_row(ch_ws, s, b, n, vec_ws, 1)
+    for i in range(n):
+        for j in range(n):
+            v = lz_in.dtype(0.0)
+            if j <= i:
+                for k in range(n):
+                    v = v + _chol_dl(lz_in, ljz_in, s, b, i, j, k, n, alpha) * qd_in[s, b, k]
+            ld_ws[s, b, i, j] = v
+    for j in range(n):
+        u = lz_in.dtype(0.0)
+        w = lz_in.dtype(0.0)
+        for i in range(j, n):
+            u = u + _chol_l(lz_in, s, b, i, j, n, alpha, eps) * vec_ws[s, b, 0, i]
+            w = w + ld_ws[s, b, i, j] * vec_ws[s, b, 0, i]
+        vec_ws[s, b, 2, j] = u
+        vec_ws[s, b, 3, j] = w
+    for i in range(n):
+        r = lz_in.dtype(0.0)
+        for j in range(i + 1):
+            r = (
+                r
+                + ld_ws[s, b, i, j] * vec_ws[s, b, 2, j]
+                + _chol_l(lz_in, s, b, i, j, n, alpha, eps) * vec_ws[s, b, 3, j]
+            )
+        vec_ws[s, b, 4, i] = r
+    _chol_solve_row(ch_ws, s, b, n, vec_ws, 4)
+    for k in range(n):
+        y = lz_in.dtype(0.0)
+        for i in range(n):
+            for j in range(i + 1):
+                y = (
+                    y
+                    + _chol_dl(lz_in, ljz_in, s, b, i, j, k, n, alpha)
+                    * vec_ws[s, b, 0, i]
+                    * vec_ws[s, b, 2, j]
+                )
+        hq = vec_ws[s, b, 1, k]
+        c = y - vec_ws[s, b, 4, k]
+        g = vjz_in[s, b, k, v_row]
+        hqdd_out[s, b, k] = hq
+        c_out[s, b, k] = c
+        g_out[s, b, k] = g
+        tau_out[s, b, k] = hq + c + g
+
+
 # ----------------------------------------------------------------------------- matrices, energy
 @wp.kernel
 def pd_matrix_energy_kernel(
@@ -727,6 +804,38 @@ def pd_matrix_energy_kernel(
 
 
 # ----------------------------------------------------------------------------- element-wise
+@wp.kernel
+def pd_energy_bwd_kernel(
+    lz_in: wp.array3d(dtype=Any),
+    v_row: int,
+    hyper_in: wp.array(dtype=Any),
+    v_in: wp.array3d(dtype=Any),
+    adj_t_in: wp.array2d(dtype=Any),
+    adj_pot_in: wp.array2d(dtype=Any),
+    vec_ws: wp.array4d(dtype=Any),
+    adj_lz_out: wp.array3d(dtype=Any),
+    adj_vz_out: wp.array3d(dtype=Any),
+    adj_v_out: wp.array3d(dtype=Any),
+):
+    """Adjoint of the energy of pd_matrix_energy_kernel: T = 1/2 |u|^2 + 1/2 eps |v|^2 with u = L^T v
+    (dT/dL_ij = v_i u_j, dT/dv = L u + eps v) and V = vz[v_row]; accumulates; thread per (s, b)."""
+    s, b = wp.tid()
+    n = v_in.shape[2]
+    alpha = hyper_in[0]
+    eps = hyper_in[1]
+    at = adj_t_in[s, b]
+    _lt_times(lz_in, s, b, n, alpha, eps, v_in, vec_ws, 0)
+    for i in range(n):
+        vi = v_in[s, b, i]
+        av = eps * vi
+        for j in range(i + 1):
+            uj = vec_ws[s, b, 0, j]
+            av = av + _chol_l(lz_in, s, b, i, j, n, alpha, eps) * uj
+            _acc_l_adjoint(lz_in, s, b, i, j, n, alpha, at * vi * uj, adj_lz_out)
+        adj_v_out[s, b, i] = adj_v_out[s, b, i] + at * av
+    adj_vz_out[s, b, v_row] = adj_vz_out[s, b, v_row] + adj_pot_in[s, b]
+
+
 @wp.kernel
 def axpy_kernel(
     x_in: wp.array3d(dtype=Any), k_in: wp.array3d(dtype=Any), h: Any, y_out: wp.array3d(dtype=Any)
@@ -820,7 +929,9 @@ ALL_KERNELS = (
     lag_forward_bwd_kernel,
     ham_forward_kernel,
     ham_forward_bwd_kernel,
+    ham_decomposition_kernel,
     pd_matrix_energy_kernel,
+    pd_energy_bwd_kernel,
     axpy_kernel,
     accumulate_kernel,
     rk4_combine_kernel,

@@ -380,6 +380,31 @@ class StructuredModel:
         _, t, pot = self.matrix_and_energy(q, v)
         return t, pot
 
+    def energy_vjp(
+        self,
+        q: wp.array,
+        v: wp.array,
+        adj_t: wp.array,
+        adj_pot: wp.array,
+        adj_q: wp.array,
+        adj_v: wp.array,
+    ) -> None:
+        """Accumulate the VJP of ``energy(q, v)`` for (adj_t, adj_pot) [S, B] into adj_q, adj_v
+        [S, B, n] and the parameter grads."""
+        b = self.check_state("q", q)
+        for name, arr in (("v", v), ("adj_q", adj_q), ("adj_v", adj_v)):
+            self.check_state(name, arr, b)
+        check_array("adj_t", adj_t, (self.n_seeds, b), self.scalar)
+        check_array("adj_pot", adj_pot, (self.n_seeds, b), self.scalar)
+        ws = self.eval_network(q)
+        self._zero_adjoints(ws)
+        lz, _, _, _, v_row = self._heads(ws)
+        adj_lz = self._adj_heads(ws)[0]
+        adj_vz = ws.nets["trunk" if self.spec.shared_trunk else "vnet"].adj_head
+        args = [lz, v_row, self._hyper, v, adj_t, adj_pot, ws.vec, adj_lz, adj_vz, adj_v]
+        self._launch("pd_energy_bwd_kernel", (self.n_seeds, b), args)
+        self._network_vjp(q, ws, adj_q)
+
     def mass_matrix(self, q: wp.array) -> wp.array:
         """H(q) [S, B, n, n] (for the Hamiltonian model the inverse of its predicted H^-1)."""
         m, _, _ = self.matrix_and_energy(q, q)
@@ -390,24 +415,20 @@ class StructuredModel:
     def decomposition(
         self, q: wp.array, qd: wp.array, qdd: wp.array
     ) -> tuple[wp.array, wp.array, wp.array, wp.array]:
-        """Lagrangian (H qdd, c, g, tau = their sum), each [S, B, n]."""
-        self._need("lagrangian", "decomposition")
+        """(H qdd, c, g, tau = their sum), each [S, B, n]: the Lagrangian form of either model (for the
+        Hamiltonian, H is the inverse of the predicted H^-1, applied by Cholesky solves)."""
         b = self.check_state("q", q)
         self.check_state("qd", qd, b)
         self.check_state("qdd", qdd, b)
         ws = self.eval_network(q, keep=False)
         lz, ljz, _, vjz, v_row = self._heads(ws)
         outs = [self._out(None, self.n_seeds, b, self.n_dof) for _ in range(4)]
-        self._launch(
-            "lag_decomposition_kernel",
-            (self.n_seeds, b),
-            [lz, ljz, vjz, v_row, self._hyper, qd, qdd, ws.ld, ws.vec, *outs],
-        )
+        if self.kind == "lagrangian":
+            args = [lz, ljz, vjz, v_row, self._hyper, qd, qdd, ws.ld, ws.vec, *outs]
+        else:
+            args = [lz, ljz, vjz, v_row, self._hyper, qd, qdd, ws.ld, ws.ch, ws.vec, *outs]
+        self._launch(f"{self.kind[:3]}_decomposition_kernel", (self.n_seeds, b), args)
         return outs[0], outs[1], outs[2], outs[3]
-
-    def _need(self, kind: str, what: str) -> None:
-        if self.kind != kind:
-            raise KernelShapeError(f"{what} is defined for the {kind} model, this one is {self.kind}")
 
     def inverse(self, q: wp.array, v: wp.array, a: wp.array, tau_out: wp.array | None = None) -> wp.array:
         """Inverse model tau [S, B, n]: (q, qd, qdd) for the Lagrangian, (q, p, pdot) Hamiltonian."""
