@@ -14,6 +14,7 @@ def register(sub) -> None:
     mp.add_argument("--datasets", default=None, help="comma-separated subset: character,uniform")
     mp.add_argument("--no-progress", action="store_true")
     mp.add_argument("--resume", action="store_true", help="reuse/continue the checkpoints in OUT")
+    mp.add_argument("--workers", type=int, default=1, help="train the models in this many processes")
     mp.set_defaults(func=_model_prediction)
 
     from experiments.cmd_reproduce_control import register_control
@@ -46,6 +47,7 @@ def _model_prediction(args) -> int:
         datasets=datasets,
         progress=not args.no_progress,
         resume=args.resume,
+        workers=args.workers,
     )
     return 0
 

@@ -43,6 +43,7 @@ def register(sub) -> None:
         ("patience", int),
         ("lr-min", float),
         ("refine-iters", int),
+        ("refine-samples", int),
         ("actuator-penalty", float),
     ):
         tr.add_argument(f"--{name}", type=typ, default=None)
@@ -119,6 +120,7 @@ def _train(args) -> int:
         lr_min=args.lr_min,
         lr_schedule=args.lr_schedule,
         refine_iters=args.refine_iters,
+        refine_samples=args.refine_samples,
         friction=args.friction,
         actuator=args.actuator,
         actuator_penalty=args.actuator_penalty,

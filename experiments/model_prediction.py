@@ -35,7 +35,14 @@ from pathlib import Path
 
 import numpy as np
 
-from learners.metrics import energy_drift, inverse_metrics, rollout, summarize, valid_prediction_time
+from learners.metrics import (
+    energy_drift,
+    energy_tracking_error,
+    inverse_metrics,
+    rollout,
+    summarize,
+    valid_prediction_time,
+)
 from learners.training import Trainer, make_config
 
 MODELS = ("delan-structured", "delan-blackbox", "hnn-structured", "hnn-blackbox", "ffnn", "sysid")
@@ -64,12 +71,14 @@ PAPER = {
 class Preset:
     """Training budget of one run. ``epochs`` / ``refine`` are ``{dataset: {model: n}}``: Adam epochs
     (the paper's optimiser, lr ``lr`` decayed to ``lr_min`` by ``lr_schedule``), then ``refine``
-    full-batch stacked L-BFGS iterations (:mod:`learners.lbfgs`; 0 for none)."""
+    full-batch stacked L-BFGS iterations (:mod:`learners.lbfgs`; 0 for none) on all training samples
+    or a fixed subset of ``refine_samples[dataset]``."""
 
     name: str
     seeds: int = 10
     epochs: dict = field(default_factory=dict)
     refine: dict = field(default_factory=dict)
+    refine_samples: dict = field(default_factory=dict)  # {dataset: L-BFGS subset size (0: all)}
     lr: float = 1e-4
     lr_schedule: str = "constant"
     lr_min: float = 1e-6
@@ -89,22 +98,29 @@ def _per_model(value: int, **overrides: int) -> dict:
 
 
 def full_preset(seeds: int = 10) -> Preset:
-    """The full run: Adam to a plateau, then L-BFGS to convergence on the (small) character set.
+    """The full run: Adam to a plateau, then L-BFGS to convergence.
 
-    On the 100k-sample uniform set a full-batch L-BFGS iteration costs ~10 s for 10 seeds on 2 cores,
-    so the uniform set gets a longer Adam phase and no refinement. The black-box Lagrangian's Hessian
-    makes its iterations ~6x dearer than the structured model's, hence its smaller budgets.
+    Character set: L-BFGS over all 2,459 training samples. Uniform set: Adam over all 100k samples,
+    then L-BFGS on a fixed 5k-sample subset (a full-batch iteration over 100k costs ~10 s for 10 seeds
+    on 2 cores; on 5k samples the structured models reach the training set's own accuracy on the
+    held-out set, so the subset loses nothing measurable). The structured DeLaN needs ~6000 iterations
+    there (held-out tau nMSE 3e-6 after 1500, 1e-6 after 3000, 1e-7 after 6000; one seed). The
+    black-box Lagrangian's Hessian makes its iterations ~6x dearer, hence its smaller budgets.
     """
     return Preset(
         "full",
         seeds,
-        epochs={"character": _per_model(300, delan_blackbox=150), "uniform": _per_model(150)},
+        epochs={
+            "character": _per_model(300, delan_blackbox=150),
+            "uniform": _per_model(4, delan_blackbox=2, hnn_blackbox=10, ffnn=40),
+        },
         refine={
             "character": _per_model(
                 3000, hnn_structured=6000, delan_blackbox=500, hnn_blackbox=1500, ffnn=2000
             ),
-            "uniform": _per_model(0),
+            "uniform": _per_model(6000, delan_blackbox=300, hnn_blackbox=1500, ffnn=2000),
         },
+        refine_samples={"uniform": 5000},
         lr=3e-3,
         lr_schedule="cosine",
         lr_min=1e-5,
@@ -228,6 +244,8 @@ def evaluate_model(model, truth, data: dict, truth_roll: dict) -> tuple[dict, di
     res["rollout_q_mse"] = np.where(np.isfinite(err), err, np.nan).mean((1, 2))
     if model.has_energy:
         res["energy_drift_J"] = energy_drift(ro["energy"]).mean(1)
+        track = energy_tracking_error(model, truth_roll["q"], truth_roll["qd"], truth_roll["energy"])
+        res["energy_track_J"] = track.mean(1)
     return res, {"inverse": pred, "rollout": ro}
 
 
@@ -243,6 +261,77 @@ def truth_rollout(truth, data: dict) -> dict:
     return {"q": q, "qd": qd, "p": p, "energy": (T + V).reshape(B, T1)}
 
 
+def train_config(preset: Preset, ds: str, name: str, progress: bool = True):
+    """The TrainConfig of model ``name`` on data set ``ds`` under ``preset``."""
+    return make_config(
+        "pendulum2",
+        model=name,
+        seeds=list(range(preset.seeds)),
+        epochs=preset.epochs[ds].get(name, 100),
+        refine_iters=preset.refine.get(ds, {}).get(name, 0),
+        refine_samples=preset.refine_samples.get(ds, 0),
+        lr=preset.lr,
+        lr_schedule=preset.lr_schedule,
+        lr_min=preset.lr_min,
+        loss=preset.losses.get(name, "auto"),
+        batch_size=preset.batch_size,
+        dtype=preset.dtype,
+        continuous=[True, True],
+        val_every=0,
+        progress=progress,
+    )
+
+
+def _estimated_cost(preset: Preset, ds: str, name: str) -> float:
+    """Relative training cost (for longest-first scheduling): samples seen, Adam and L-BFGS."""
+    n = preset.uniform_samples if ds == "uniform" else 2459
+    n_ref = preset.refine_samples.get(ds, 0) or n
+    per_sample = {"delan-blackbox": 6.0, "hnn-blackbox": 2.0, "ffnn": 0.5, "sysid": 0.0}.get(name, 1.0)
+    work = preset.epochs[ds].get(name, 100) * n + 1.1 * preset.refine.get(ds, {}).get(name, 0) * n_ref
+    return per_sample * work
+
+
+def _train_job(preset: Preset, ds: str, name: str, ckpt: str) -> float:
+    """Worker process: train one model to its checkpoint; returns the training wall time (s)."""
+    import torch
+
+    import sim
+
+    torch.set_num_threads(1)
+    t0 = time.time()
+    system = sim.load_system("pendulum2", damping=False)
+    data = load_data(system, preset)[ds]
+    trainer = Trainer(train_config(preset, ds, name, progress=False), data["train"], checkpoint_path=ckpt)
+    if Path(ckpt).is_file():
+        trainer.resume()
+    trainer.run()
+    return time.time() - t0
+
+
+def _train_parallel(preset: Preset, jobs: list[tuple[str, str]], out: Path, workers: int, log) -> dict:
+    """Train ``jobs`` [(dataset, model)] in ``workers`` processes, longest first, each to its checkpoint
+    (the evaluation then resumes from them); returns {(dataset, model): train wall time}."""
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    order = sorted(jobs, key=lambda j: _estimated_cost(preset, *j), reverse=True)
+    times: dict = {}
+    ctx = mp.get_context("spawn")
+    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
+        futs = {
+            pool.submit(_train_job, preset, ds, name, str(out / "checkpoints" / f"{ds}_{name}.ckpt")): (
+                ds,
+                name,
+            )
+            for ds, name in order
+        }
+        for fut in futs:
+            ds, name = futs[fut]
+            times[(ds, name)] = fut.result()  # re-raises a worker's error (its name, epoch, seed)
+            log(f"[{ds}] {name}: trained in {times[(ds, name)]:.0f} s (worker)")
+    return times
+
+
 def run(
     out_dir: str | Path,
     quick: bool = False,
@@ -253,8 +342,12 @@ def run(
     preset: Preset | None = None,
     log=print,
     resume: bool = False,
+    workers: int = 1,
 ) -> dict:
-    """Run the experiment; returns the metrics dict (also written to ``out_dir/metrics.json``)."""
+    """Run the experiment; returns the metrics dict (also written to ``out_dir/metrics.json``).
+
+    ``workers`` > 1 trains the models in that many processes first (longest first; Warp's CPU
+    launches use one core each), then evaluates them here from their checkpoints."""
     import sim
 
     out = Path(out_dir)
@@ -268,44 +361,36 @@ def run(
     metrics: dict = {}
     raw: dict = {}
     timings: dict = {}
+    worker_times: dict = {}
+    if workers > 1:
+        jobs = [(ds, name) for ds in datasets for name in models]
+        worker_times = _train_parallel(preset, jobs, out, workers, log)
+        resume = True
     for ds in datasets:
         d = data[ds]
         troll = truth_rollout(truth, d)
         metrics[ds], raw[ds], timings[ds] = {}, {"truth": troll}, {}
         for name in models:
             t0 = time.time()
-            cfg = make_config(
-                "pendulum2",
-                model=name,
-                seeds=list(range(preset.seeds)),
-                epochs=preset.epochs[ds].get(name, 100),
-                refine_iters=preset.refine.get(ds, {}).get(name, 0),
-                lr=preset.lr,
-                lr_schedule=preset.lr_schedule,
-                lr_min=preset.lr_min,
-                loss=preset.losses.get(name, "auto"),
-                batch_size=preset.batch_size,
-                dtype=preset.dtype,
-                continuous=[True, True],
-                val_every=0,
-                progress=progress,
-            )
+            cfg = train_config(preset, ds, name, progress)
             ckpt = out / "checkpoints" / f"{ds}_{name}.ckpt"
             trainer = Trainer(cfg, d["train"], checkpoint_path=ckpt)
             resumed = resume and ckpt.is_file()
             if resumed:
                 trainer.resume()  # continues (or skips) training; refuses another data set or config
             hist = trainer.run()
-            t_train = time.time() - t0
+            t_eval0 = time.time()
+            t_train = worker_times.get((ds, name), t_eval0 - t0)
             res, pr = evaluate_model(trainer.model, truth, d, troll)
             metrics[ds][name] = {k: summarize(v) for k, v in res.items()}
             raw[ds][name] = pr
             timings[ds][name] = {
                 "train_s": t_train,
-                "eval_s": time.time() - t0 - t_train,
+                "eval_s": time.time() - t_eval0,
                 "epochs": hist["epochs_done"],
                 "refine_iters": hist.get("refine_iters_done", 0),
-                "resumed_from_checkpoint": bool(resumed),
+                "resumed_from_checkpoint": bool(resumed) and (ds, name) not in worker_times,
+                "trained_in_worker": (ds, name) in worker_times,
                 "final_train_loss": float(np.mean(hist["train_loss"][-1])) if hist["train_loss"] else None,
             }
             m = metrics[ds][name]

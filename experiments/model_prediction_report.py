@@ -24,6 +24,7 @@ COLUMNS = (
     ("vpt_s", "VPT (s)"),
     ("vpt_botev_s", "VPT Botev (s)"),
     ("energy_drift_J", "energy drift (J)"),
+    ("energy_track_J", "energy tracking RMS (J)"),
 )
 
 
@@ -57,7 +58,12 @@ def write_report(path: Path, metrics: dict, preset, timings: dict, wall: float) 
         f"Training: Adam (lr {preset.lr:g}, {preset.lr_schedule} to {preset.lr_min:g}, batch "
         f"{preset.batch_size}, weight decay 1e-5), then full-batch stacked L-BFGS iterations (column "
         "'epochs + L-BFGS'). The paper trains with Adam alone at lr 1e-4 to convergence; the L-BFGS "
-        "phase is this harness's way to reach convergence within a CPU budget.",
+        "phase is this harness's way to reach convergence within a CPU budget."
+        + "".join(
+            f" {ds.capitalize()} set: L-BFGS on a fixed {n}-sample subset of its training set."
+            for ds, n in preset.refine_samples.items()
+            if n
+        ),
         "",
     ]
     for ds, title in (("character", "Character data (test letters e, q, v)"), ("uniform", "Uniform data")):
@@ -97,6 +103,15 @@ def write_report(path: Path, metrics: dict, preset, timings: dict, wall: float) 
             if s in m and b in m:
                 ok = mean(s, "tau_nmse") < mean(b, "tau_nmse")
                 lines.append(f"- [{ds}] {s} beats {b} on τ nMSE: {'yes' if ok else 'NO'}")
+        for s in ("delan-structured", "hnn-structured"):
+            if s in m:
+                p_tau, p_vpt = PAPER[ds][s][0], float(PAPER[ds][s][1].split()[0])
+                tau, vpt = mean(s, "tau_nmse"), mean(s, "vpt_s")
+                lines.append(
+                    f"- [{ds}] {s} within 3x of the paper: τ nMSE {tau:.1e} vs {p_tau:.1e} "
+                    f"({'yes' if tau <= 3 * p_tau else 'NO'}), VPT {vpt:.2f} vs {p_vpt:.2f} s "
+                    f"({'yes' if vpt >= p_vpt / 3 else 'NO'})"
+                )
     figs = (["fig_inverse_character.png"] if "character" in metrics else []) + [
         f"fig_rollout_{ds}.png" for ds in metrics
     ]

@@ -178,3 +178,18 @@ def energy_drift(energy: np.ndarray) -> np.ndarray:
         if np.isfinite(energy).any()
         else np.full(energy.shape[:2], np.nan)
     )
+
+
+def energy_tracking_error(
+    model: StackedModel, q: np.ndarray, qd: np.ndarray, energy: np.ndarray
+) -> np.ndarray:
+    """RMS over time of the learned energy along true trajectories minus the true energy, each
+    trajectory's mean offset removed (V is defined up to a constant): ``[S, B]`` in J.
+
+    q, qd ``[B, T, n]`` and energy ``[B, T]`` are the true states and energy."""
+    B, T, n = q.shape
+    with torch.no_grad():
+        kin, pot = model.energy_t(_t(model, q.reshape(B * T, n)), _t(model, qd.reshape(B * T, n)))
+    err = (_np(kin) + _np(pot)).reshape(-1, B, T) - energy[None]
+    err = err - err.mean(-1, keepdims=True)
+    return np.sqrt((err**2).mean(-1))

@@ -72,6 +72,7 @@ class TrainConfig:
     refine_iters: int = 0  # full-batch stacked L-BFGS iterations after the Adam epochs (0: off)
     refine_history: int = 50  # L-BFGS memory (pairs)
     refine_chunk: int = 8192  # samples per forward/backward chunk of the full-batch loss
+    refine_samples: int = 0  # L-BFGS on this many training samples (a fixed random subset; 0: all)
     progress: bool = True
     friction: list[str] = field(default_factory=list)  # viscous, coulomb, stiction, stribeck (learnable)
     friction_v_eps: float = 1e-2  # smoothing velocity of the Coulomb/stiction sign (rad/s or m/s)
@@ -98,8 +99,9 @@ class TrainConfig:
             raise ConfigError(f"lr_min must be in (0, lr], got lr_min={self.lr_min} lr={self.lr}")
         if self.dtype not in ("float32", "float64"):
             raise ConfigError(f"dtype must be float32 or float64, got {self.dtype!r}")
-        for k in ("width", "depth", "batch_size", "epochs", "refine_iters", "refine_history", "refine_chunk"):
-            if int(getattr(self, k)) < (0 if k in ("epochs", "refine_iters") else 1):
+        ints = ("width", "depth", "batch_size", "epochs", "refine_iters", "refine_history", "refine_chunk")
+        for k in (*ints, "refine_samples"):
+            if int(getattr(self, k)) < (0 if k in ("epochs", "refine_iters", "refine_samples") else 1):
                 raise ConfigError(f"{k} must be positive, got {getattr(self, k)}")
 
     @property
@@ -380,17 +382,28 @@ class Trainer:
         self.lbfgs = StackedLBFGS(params, history=self.cfg.refine_history)
         return self.lbfgs
 
+    def refine_indices(self) -> torch.Tensor:
+        """Training samples of the L-BFGS refinement: all, or ``refine_samples`` of them drawn once with
+        a fixed generator (a property of the data set, the same for every seed; sorted)."""
+        n_all = next(iter(self.train_t.values())).shape[0]
+        k = self.cfg.refine_samples
+        if k == 0 or k >= n_all:
+            return torch.arange(n_all)
+        perm = torch.randperm(n_all, generator=torch.Generator().manual_seed(0))
+        return perm[:k].sort().values
+
     def _full_batch_closure(self):
-        """Per-seed loss on the whole training set, gradients accumulated chunk by chunk."""
+        """Per-seed loss on the refinement samples, gradients accumulated chunk by chunk."""
         S = self.model.S
-        N = next(iter(self.train_t.values())).shape[0]
+        sel = self.refine_indices()
+        N = sel.shape[0]
         chunk = min(self.cfg.refine_chunk, N)
 
         def closure() -> torch.Tensor:
             self.model.zero_grad(set_to_none=True)
             total = torch.zeros(S, dtype=torch.float64)
             for a in range(0, N, chunk):
-                idx = torch.arange(a, min(a + chunk, N)).expand(S, -1)
+                idx = sel[a : min(a + chunk, N)].expand(S, -1)
                 loss = self._loss(self.train_t, idx) * (idx.shape[1] / N)
                 loss.sum().backward()
                 total += loss.detach().double()

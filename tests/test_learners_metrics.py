@@ -7,10 +7,20 @@ import json
 import numpy as np
 import pytest
 
-from learners.metrics import energy_drift, inverse_metrics, nmse, rollout, summarize, valid_prediction_time
+from learners.metrics import (
+    energy_drift,
+    energy_tracking_error,
+    inverse_metrics,
+    nmse,
+    rollout,
+    summarize,
+    valid_prediction_time,
+)
 from learners.registry import build_model
 
 EXACT_NMSE = 1e-12  # system identification with the true parameters
+ENERGY_TRACK_TOL = 1e-5  # J: the true model vs its own energy (README constants rounded)
+PARALLEL_RTOL = 1e-4  # worker-process training vs in-process (torch thread counts differ)
 DT = 0.01
 
 
@@ -79,6 +89,38 @@ def test_true_parameters_give_exact_metrics_and_conserved_energy():
     ro = rollout(model, q[:2], np.zeros((2, 2)), np.zeros((2, 100, 2)), DT, substeps=2)
     assert ro["q"].shape == (2, 2, 101, 2) and ro["valid"].all()
     assert energy_drift(ro["energy"]).max() < 1e-6
+
+
+def test_energy_tracking_is_zero_for_the_true_model_and_sees_a_wrong_mass():
+    """sysid at the true parameters tracks the true energy up to a constant; a scaled-up
+    mass matrix (kinetic energy off by 10 %) shows up as a tracking error."""
+    truth = _truth()
+    model = build_model("sysid", 2, [0])
+    rng = np.random.default_rng(1)
+    q, qd = rng.uniform(-2, 2, (3, 50, 2)), rng.uniform(-3, 3, (3, 50, 2))
+    kin, pot = truth.energy(q.reshape(-1, 2), qd.reshape(-1, 2))
+    energy = (kin + pot).reshape(3, 50)
+    assert energy_tracking_error(model, q, qd, energy + 7.0).max() < ENERGY_TRACK_TOL
+    wrong = energy_tracking_error(model, q, qd, (1.1 * kin + pot).reshape(3, 50))
+    assert wrong.min() > 100 * ENERGY_TRACK_TOL
+
+
+@pytest.mark.slow
+def test_model_prediction_parallel_workers_equal_one_process(tmp_path):
+    """Training in worker processes (then evaluating from their checkpoints) gives the one-process run."""
+    from experiments.model_prediction import quick_preset, run
+
+    preset = quick_preset(seeds=2)
+    preset.epochs = {"character": {"ffnn": 2, "sysid": 1}}
+    preset.refine = {"character": {"ffnn": 3}}
+    kw = dict(preset=preset, models=("ffnn", "sysid"), datasets=("character",), progress=False)
+    one = run(tmp_path / "one", log=lambda *_: None, **kw)
+    two = run(tmp_path / "two", log=lambda *_: None, workers=2, **kw)
+    for name in ("ffnn", "sysid"):
+        a, b = one["character"][name]["tau_nmse"]["per_seed"], two["character"][name]["tau_nmse"]["per_seed"]
+        assert np.allclose(a, b, rtol=PARALLEL_RTOL, atol=0.0), (name, a, b)
+    timings = json.loads((tmp_path / "two" / "run.json").read_text())["timings"]["character"]
+    assert timings["ffnn"]["trained_in_worker"] and timings["ffnn"]["epochs"] == 2
 
 
 @pytest.mark.slow

@@ -330,6 +330,18 @@ def test_refinement_stacked_equals_separate_runs(name):
             assert (ps[k][i] - v[0]).abs().max().item() < STACK_TOL, f"{k} of seed {s}"
 
 
+def test_refinement_on_a_subset_uses_the_same_samples_for_every_seed():
+    data = _data()
+    a = Trainer(_cfg("delan-structured", SEEDS, refine_samples=40), data)
+    b = Trainer(_cfg("delan-structured", [7], refine_samples=40), data)
+    sel = a.refine_indices()
+    assert torch.equal(sel, b.refine_indices()) and sel.shape == (40,)
+    assert torch.equal(sel, torch.unique(sel)) and int(sel.max()) < len(data["q"])
+    want = a._loss(a.train_t, sel.expand(len(SEEDS), -1)).detach().double()
+    assert torch.allclose(a._full_batch_closure()(), want, rtol=1e-12, atol=0.0)
+    assert Trainer(_cfg("delan-structured", SEEDS), data).refine_indices().shape == (len(data["q"]),)
+
+
 def test_refinement_resume_equals_uninterrupted_run(tmp_path):
     data = _data()
     full = Trainer(_cfg("delan-structured", SEEDS, refine_iters=12), data)
