@@ -21,7 +21,7 @@ from collections.abc import Sequence
 import torch
 
 from learners.models.base import StackedModel
-from learners.reference import MLPSpec, StructuredHamiltonianRef, StructuredLagrangianRef
+from learners.reference import MLPSpec, StructuredHamiltonianRef, StructuredLagrangianRef, _directional
 
 
 def _spec(n_dof, width, depth, activation, continuous, alpha, eps, shared_trunk) -> MLPSpec:
@@ -35,14 +35,6 @@ def _spec(n_dof, width, depth, activation, continuous, alpha, eps, shared_trunk)
         eps=eps,
         shared_trunk=shared_trunk,
     )
-
-
-def _directional(y: torch.Tensor, x: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
-    """Per-sample ``(dy/dx) v`` by the double-backward trick (y [S,B,n] computed from x [S,B,n])."""
-    u = torch.zeros_like(y, requires_grad=True)
-    (gx,) = torch.autograd.grad(y, x, grad_outputs=u, create_graph=True)
-    (jv,) = torch.autograd.grad(gx, u, grad_outputs=v, create_graph=True)
-    return jv
 
 
 class _StructuredWrapper(StackedModel):
