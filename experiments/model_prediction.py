@@ -282,9 +282,9 @@ def train_config(preset: Preset, ds: str, name: str, progress: bool = True):
     )
 
 
-def _estimated_cost(preset: Preset, ds: str, name: str) -> float:
-    """Relative training cost (for longest-first scheduling): samples seen, Adam and L-BFGS."""
-    n = preset.uniform_samples if ds == "uniform" else 2459
+def _estimated_cost(preset: Preset, ds: str, name: str, n: int) -> float:
+    """Relative training cost (for longest-first scheduling) of ``n`` training samples: samples seen,
+    Adam and L-BFGS."""
     n_ref = preset.refine_samples.get(ds, 0) or n
     per_sample = {"delan-blackbox": 6.0, "hnn-blackbox": 2.0, "ffnn": 0.5, "sysid": 0.0}.get(name, 1.0)
     work = preset.epochs[ds].get(name, 100) * n + 1.1 * preset.refine.get(ds, {}).get(name, 0) * n_ref
@@ -308,13 +308,16 @@ def _train_job(preset: Preset, ds: str, name: str, ckpt: str) -> float:
     return time.time() - t0
 
 
-def _train_parallel(preset: Preset, jobs: list[tuple[str, str]], out: Path, workers: int, log) -> dict:
-    """Train ``jobs`` [(dataset, model)] in ``workers`` processes, longest first, each to its checkpoint
-    (the evaluation then resumes from them); returns {(dataset, model): train wall time}."""
+def _train_parallel(
+    preset: Preset, jobs: list[tuple[str, str]], sizes: dict, out: Path, workers: int, log
+) -> dict:
+    """Train ``jobs`` [(dataset, model)] in ``workers`` processes, longest first (``sizes``: training
+    samples per data set), each to its checkpoint (the evaluation then resumes from them); returns
+    {(dataset, model): train wall time}."""
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor
 
-    order = sorted(jobs, key=lambda j: _estimated_cost(preset, *j), reverse=True)
+    order = sorted(jobs, key=lambda j: _estimated_cost(preset, *j, sizes[j[0]]), reverse=True)
     times: dict = {}
     ctx = mp.get_context("spawn")
     with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
@@ -364,7 +367,8 @@ def run(
     worker_times: dict = {}
     if workers > 1:
         jobs = [(ds, name) for ds in datasets for name in models]
-        worker_times = _train_parallel(preset, jobs, out, workers, log)
+        sizes = {ds: len(data[ds]["train"]["q"]) for ds in datasets}
+        worker_times = _train_parallel(preset, jobs, sizes, out, workers, log)
         resume = True
     for ds in datasets:
         d = data[ds]

@@ -1,4 +1,6 @@
-"""Warp kernels of the structured DeLaN / HNN models (one Warp module, float32 and float64 overloads).
+"""Warp kernels of the structured DeLaN / HNN models, float32 and float64 overloads of all of them
+(``kernel_for``): the Lagrangian, energy and element-wise kernels here, the Hamiltonian ones in
+:mod:`warp_kernels.hamiltonian_kernels`, the Cholesky-head functions in :mod:`warp_kernels.cholesky`.
 
 Every kernel is forward-only Warp code (``enable_backward`` is off for this module): gradients come
 from the hand-written adjoint kernels below (``*_bwd_*``), never from Warp's autodiff, which is
@@ -24,6 +26,20 @@ from typing import Any
 
 import warp as wp
 
+from warp_kernels.cholesky import (
+    _acc_chol_adjoint,
+    _acc_l_adjoint,
+    _chol_dl,
+    _chol_factor_h,
+    _chol_l,
+    _chol_solve_row,
+    _lt_times,
+)
+from warp_kernels.hamiltonian_kernels import (
+    ham_decomposition_kernel,
+    ham_forward_bwd_kernel,
+    ham_forward_kernel,
+)
 from warp_kernels.network_kernels import (
     CPU_FLAGS,
     LANES,
@@ -42,148 +58,6 @@ from warp_kernels.network_kernels import (
 wp.set_module_options({"enable_backward": False, "cpu_compiler_flags": CPU_FLAGS})
 
 VEC_WS_ROWS = 7  # rows of the dynamics workspace vec_ws [S, B, 7, n] (see the module docstring)
-
-
-# ----------------------------------------------------------------------------- Cholesky factor
-@wp.func
-def _chol_l(lz: wp.array3d(dtype=Any), s: int, b: int, i: int, j: int, n: int, alpha: Any, eps: Any):
-    """L_ij from the head (0 above the diagonal); the diagonal from the cache that
-    unpack_blk_kernel appends to the head rows (alpha and eps are applied there)."""
-    if i == j:
-        return lz[s, b, lz.shape[2] - 2 * n + i]
-    if i > j:
-        return lz[s, b, n + (i * (i - 1)) // 2 + j]
-    return lz.dtype(0.0)
-
-
-@wp.func
-def _chol_dl(
-    lz: wp.array3d(dtype=Any),
-    ljz: wp.array4d(dtype=Any),
-    s: int,
-    b: int,
-    i: int,
-    j: int,
-    k: int,
-    n: int,
-    alpha: Any,
-):
-    """dL_ij / dq_k."""
-    if i == j:
-        return lz[s, b, lz.shape[2] - n + i] * ljz[s, b, k, i]
-    if i > j:
-        return ljz[s, b, k, n + (i * (i - 1)) // 2 + j]
-    return lz.dtype(0.0)
-
-
-@wp.func
-def _acc_chol_adjoint(
-    lz: wp.array3d(dtype=Any),
-    ljz: wp.array4d(dtype=Any),
-    s: int,
-    b: int,
-    i: int,
-    j: int,
-    k: int,
-    n: int,
-    alpha: Any,
-    adj_dl: Any,
-    adj_lz_out: wp.array3d(dtype=Any),
-    adj_ljz_out: wp.array4d(dtype=Any),
-):
-    """Accumulate the adjoint of dL_ij/dq_k into the raw head and its tangent."""
-    if i == j:
-        sg = lz[s, b, lz.shape[2] - n + i]
-        adj_ljz_out[s, b, k, i] = adj_ljz_out[s, b, k, i] + adj_dl * sg
-        one = type(sg)(1.0)
-        adj_lz_out[s, b, i] = adj_lz_out[s, b, i] + adj_dl * ljz[s, b, k, i] * sg * (one - sg)
-    else:
-        r = n + (i * (i - 1)) // 2 + j
-        adj_ljz_out[s, b, k, r] = adj_ljz_out[s, b, k, r] + adj_dl
-
-
-@wp.func
-def _acc_l_adjoint(
-    lz: wp.array3d(dtype=Any),
-    s: int,
-    b: int,
-    i: int,
-    j: int,
-    n: int,
-    alpha: Any,
-    adj_l: Any,
-    adj_lz_out: wp.array3d(dtype=Any),
-):
-    """Accumulate the adjoint of L_ij into the raw head."""
-    if i == j:
-        adj_lz_out[s, b, i] = adj_lz_out[s, b, i] + adj_l * lz[s, b, lz.shape[2] - n + i]
-    else:
-        r = n + (i * (i - 1)) // 2 + j
-        adj_lz_out[s, b, r] = adj_lz_out[s, b, r] + adj_l
-
-
-@wp.func
-def _chol_factor_h(
-    lz: wp.array3d(dtype=Any),
-    s: int,
-    b: int,
-    n: int,
-    alpha: Any,
-    eps: Any,
-    ch_ws: wp.array4d(dtype=Any),
-):
-    """Cholesky factor C of H = L L^T + eps I into ch_ws[s, b] (lower triangle)."""
-    for j in range(n):
-        for i in range(j, n):
-            hij = lz.dtype(0.0)
-            for k in range(j + 1):
-                hij = hij + _chol_l(lz, s, b, i, k, n, alpha, eps) * _chol_l(lz, s, b, j, k, n, alpha, eps)
-            if i == j:
-                hij = hij + eps
-            for k in range(j):
-                hij = hij - ch_ws[s, b, i, k] * ch_ws[s, b, j, k]
-            if i == j:
-                ch_ws[s, b, j, j] = wp.sqrt(hij)
-            else:
-                ch_ws[s, b, i, j] = hij / ch_ws[s, b, j, j]
-
-
-@wp.func
-def _chol_solve_row(
-    ch_ws: wp.array4d(dtype=Any), s: int, b: int, n: int, vec_ws: wp.array4d(dtype=Any), row: int
-):
-    """vec_ws[s, b, row] <- (C C^T)^-1 vec_ws[s, b, row], in place."""
-    for i in range(n):
-        v = vec_ws[s, b, row, i]
-        for k in range(i):
-            v = v - ch_ws[s, b, i, k] * vec_ws[s, b, row, k]
-        vec_ws[s, b, row, i] = v / ch_ws[s, b, i, i]
-    for ii in range(n):
-        i = n - 1 - ii
-        v = vec_ws[s, b, row, i]
-        for k in range(i + 1, n):
-            v = v - ch_ws[s, b, k, i] * vec_ws[s, b, row, k]
-        vec_ws[s, b, row, i] = v / ch_ws[s, b, i, i]
-
-
-@wp.func
-def _lt_times(
-    lz: wp.array3d(dtype=Any),
-    s: int,
-    b: int,
-    n: int,
-    alpha: Any,
-    eps: Any,
-    x: wp.array3d(dtype=Any),
-    vec_ws: wp.array4d(dtype=Any),
-    row: int,
-):
-    """vec_ws[s, b, row] <- L^T x[s, b]."""
-    for j in range(n):
-        v = lz.dtype(0.0)
-        for i in range(j, n):
-            v = v + _chol_l(lz, s, b, i, j, n, alpha, eps) * x[s, b, i]
-        vec_ws[s, b, row, j] = v
 
 
 @wp.func
@@ -602,168 +476,6 @@ def lag_forward_bwd_kernel(
     )  # fmt: skip
 
 
-# ----------------------------------------------------------------------------- Hamiltonian
-@wp.kernel
-def ham_forward_kernel(
-    lz_in: wp.array3d(dtype=Any),
-    ljz_in: wp.array4d(dtype=Any),
-    vjz_in: wp.array4d(dtype=Any),
-    v_row: int,
-    hyper_in: wp.array(dtype=Any),
-    p_in: wp.array3d(dtype=Any),
-    tau_in: wp.array3d(dtype=Any),
-    vec_ws: wp.array4d(dtype=Any),
-    qdot_out: wp.array3d(dtype=Any),
-    pdot_out: wp.array3d(dtype=Any),
-):
-    """Hamilton's equations with H^-1 = L L^T + eps I: qdot = H^-1 p,
-    pdot = tau - dV/dq - 1/2 p^T dH^-1/dq p; thread per (s, b)."""
-    s, b = wp.tid()
-    n = p_in.shape[2]
-    alpha = hyper_in[0]
-    eps = hyper_in[1]
-    _lt_times(lz_in, s, b, n, alpha, eps, p_in, vec_ws, 0)
-    for k in range(n):
-        qv = eps * p_in[s, b, k]
-        for j in range(k + 1):
-            qv = qv + _chol_l(lz_in, s, b, k, j, n, alpha, eps) * vec_ws[s, b, 0, j]
-        y = lz_in.dtype(0.0)
-        for i in range(n):
-            for j in range(i + 1):
-                y = y + _chol_dl(lz_in, ljz_in, s, b, i, j, k, n, alpha) * p_in[s, b, i] * vec_ws[s, b, 0, j]
-        qdot_out[s, b, k] = qv
-        pdot_out[s, b, k] = tau_in[s, b, k] - vjz_in[s, b, k, v_row] - y
-
-
-@wp.kernel
-def ham_forward_bwd_kernel(
-    lz_in: wp.array3d(dtype=Any),
-    ljz_in: wp.array4d(dtype=Any),
-    v_row: int,
-    hyper_in: wp.array(dtype=Any),
-    p_in: wp.array3d(dtype=Any),
-    adj_qdot_in: wp.array3d(dtype=Any),
-    adj_pdot_in: wp.array3d(dtype=Any),
-    vec_ws: wp.array4d(dtype=Any),
-    adj_lz_out: wp.array3d(dtype=Any),
-    adj_ljz_out: wp.array4d(dtype=Any),
-    adj_vjz_out: wp.array4d(dtype=Any),
-    adj_p_out: wp.array3d(dtype=Any),
-    adj_tau_out: wp.array3d(dtype=Any),
-):
-    """Adjoint of ham_forward_kernel; accumulates into adj_*; thread per (s, b)."""
-    s, b = wp.tid()
-    n = p_in.shape[2]
-    alpha = hyper_in[0]
-    eps = hyper_in[1]
-    zero = p_in.dtype(0.0)
-    _lt_times(lz_in, s, b, n, alpha, eps, p_in, vec_ws, 0)  # u = L^T p
-    _lt_times(lz_in, s, b, n, alpha, eps, adj_qdot_in, vec_ws, 4)  # L^T adj_qdot
-    for j in range(n):  # adj_u (row 5)
-        v = vec_ws[s, b, 4, j]
-        for i in range(j, n):
-            for k in range(n):
-                v = (
-                    v
-                    - adj_pdot_in[s, b, k] * _chol_dl(lz_in, ljz_in, s, b, i, j, k, n, alpha) * p_in[s, b, i]
-                )
-        vec_ws[s, b, 5, j] = v
-    for i in range(n):
-        pi = p_in[s, b, i]
-        ap = eps * adj_qdot_in[s, b, i]
-        for j in range(i + 1):
-            uj = vec_ws[s, b, 0, j]
-            adj_l = adj_qdot_in[s, b, i] * uj + pi * vec_ws[s, b, 5, j]
-            _acc_l_adjoint(lz_in, s, b, i, j, n, alpha, adj_l, adj_lz_out)
-            ap = ap + _chol_l(lz_in, s, b, i, j, n, alpha, eps) * vec_ws[s, b, 5, j]
-            for k in range(n):
-                ak = adj_pdot_in[s, b, k]
-                adj_dl = -ak * pi * uj
-                _acc_chol_adjoint(lz_in, ljz_in, s, b, i, j, k, n, alpha, adj_dl, adj_lz_out, adj_ljz_out)
-                ap = ap - ak * _chol_dl(lz_in, ljz_in, s, b, i, j, k, n, alpha) * uj
-        adj_p_out[s, b, i] = adj_p_out[s, b, i] + ap
-        ai = adj_pdot_in[s, b, i]
-        adj_tau_out[s, b, i] = adj_tau_out[s, b, i] + ai
-        adj_vjz_out[s, b, i, v_row] = adj_vjz_out[s, b, i, v_row] + zero - ai
-
-
-@wp.kernel
-def ham_decomposition_kernel(
-    lz_in: wp.array3d(dtype=Any),
-    ljz_in: wp.array4d(dtype=Any),
-    vjz_in: wp.array4d(dtype=Any),
-    v_row: int,
-    hyper_in: wp.array(dtype=Any),
-    qd_in: wp.array3d(dtype=Any),
-    qdd_in: wp.array3d(dtype=Any),
-    ld_ws: wp.array4d(dtype=Any),
-    ch_ws: wp.array4d(dtype=Any),
-    vec_ws: wp.array4d(dtype=Any),
-    hqdd_out: wp.array3d(dtype=Any),
-    c_out: wp.array3d(dtype=Any),
-    g_out: wp.array3d(dtype=Any),
-    tau_out: wp.array3d(dtype=Any),
-):
-    """Lagrangian decomposition tau = H qdd + c + g of the structured Hamiltonian, H = (L L^T + eps I)^-1,
-    each [S, B, n]; thread per (s, b).
-
-    With p = H qd and Ld = sum_k dL/dq_k qd_k: c = -H (Ld L^T p + L Ld^T p) + y, where
-    y_k = p^T dL/dq_k L^T p = 1/2 p^T dH^-1/dq_k p (H-dot qd = -H (d/dt H^-1) p; -1/2 qd^T dH/dq_k qd = y_k).
-    vec_ws rows: 0 p, 1 H qdd, 2 u = L^T p, 3 w = Ld^T p, 4 -H (Ld u + L w)."""
-    s, b = wp.tid()
-    n = qd_in.shape[2]
-    alpha = hyper_in[0]
-    eps = hyper_in[1]
-    _chol_factor_h(lz_in, s, b, n, alpha, eps, ch_ws)
-    for i in range(n):
-        vec_ws[s, b, 0, i] = qd_in[s, b, i]
-        vec_ws[s, b, 1, i] = qdd_in[s, b, i]
-    _chol_solve_row(ch_ws, s, b, n, vec_ws, 0)
-    _chol_solve_row(ch_ws, s, b, n, vec_ws, 1)
-    for i in range(n):
-        for j in range(n):
-            v = lz_in.dtype(0.0)
-            if j <= i:
-                for k in range(n):
-                    v = v + _chol_dl(lz_in, ljz_in, s, b, i, j, k, n, alpha) * qd_in[s, b, k]
-            ld_ws[s, b, i, j] = v
-    for j in range(n):
-        u = lz_in.dtype(0.0)
-        w = lz_in.dtype(0.0)
-        for i in range(j, n):
-            u = u + _chol_l(lz_in, s, b, i, j, n, alpha, eps) * vec_ws[s, b, 0, i]
-            w = w + ld_ws[s, b, i, j] * vec_ws[s, b, 0, i]
-        vec_ws[s, b, 2, j] = u
-        vec_ws[s, b, 3, j] = w
-    for i in range(n):
-        r = lz_in.dtype(0.0)
-        for j in range(i + 1):
-            r = (
-                r
-                + ld_ws[s, b, i, j] * vec_ws[s, b, 2, j]
-                + _chol_l(lz_in, s, b, i, j, n, alpha, eps) * vec_ws[s, b, 3, j]
-            )
-        vec_ws[s, b, 4, i] = r
-    _chol_solve_row(ch_ws, s, b, n, vec_ws, 4)
-    for k in range(n):
-        y = lz_in.dtype(0.0)
-        for i in range(n):
-            for j in range(i + 1):
-                y = (
-                    y
-                    + _chol_dl(lz_in, ljz_in, s, b, i, j, k, n, alpha)
-                    * vec_ws[s, b, 0, i]
-                    * vec_ws[s, b, 2, j]
-                )
-        hq = vec_ws[s, b, 1, k]
-        c = y - vec_ws[s, b, 4, k]
-        g = vjz_in[s, b, k, v_row]
-        hqdd_out[s, b, k] = hq
-        c_out[s, b, k] = c
-        g_out[s, b, k] = g
-        tau_out[s, b, k] = hq + c + g
-
-
 # ----------------------------------------------------------------------------- matrices, energy
 @wp.kernel
 def pd_matrix_energy_kernel(
@@ -803,7 +515,6 @@ def pd_matrix_energy_kernel(
     pot_out[s, b] = vz_in[s, b, v_row]
 
 
-# ----------------------------------------------------------------------------- element-wise
 @wp.kernel
 def pd_energy_bwd_kernel(
     lz_in: wp.array3d(dtype=Any),
@@ -836,6 +547,7 @@ def pd_energy_bwd_kernel(
     adj_vz_out[s, b, v_row] = adj_vz_out[s, b, v_row] + adj_pot_in[s, b]
 
 
+# ----------------------------------------------------------------------------- element-wise
 @wp.kernel
 def axpy_kernel(
     x_in: wp.array3d(dtype=Any), k_in: wp.array3d(dtype=Any), h: Any, y_out: wp.array3d(dtype=Any)

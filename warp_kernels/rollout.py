@@ -180,15 +180,22 @@ def rollout(
 ) -> tuple[wp.array, wp.array]:
     """Integrate T = tau.shape[2] steps; returns (x, v), each [S, B, T+1, n] (index 0 = x0, v0)."""
     b = _check(model, x0, v0, tau, substeps, method)
-    s, t_steps, n = model.n_seeds, tau.shape[2], model.n_dof
-    xs = wp.zeros((s, b, t_steps + 1, n), dtype=model.scalar, device=model.device)
-    vs = wp.zeros((s, b, t_steps + 1, n), dtype=model.scalar, device=model.device)
-    wp.copy(xs[:, :, 0], x0)
-    wp.copy(vs[:, :, 0], v0)
+    t_steps = tau.shape[2]
+    xs, vs = _trajectory(model, x0, v0, t_steps)
     stepper = _Stepper(model, b, method)
     work = [stepper.z() for _ in range(4)]
     for t in range(t_steps):
         _advance(stepper, xs, vs, t, tau[:, :, t], dt, substeps, work)
+    return xs, vs
+
+
+def _trajectory(model: StructuredModel, x0: wp.array, v0: wp.array, steps: int) -> tuple[wp.array, wp.array]:
+    """Trajectory buffers ``xs, vs [S, B, steps + 1, n]`` with step 0 = (x0, v0)."""
+    shape = (model.n_seeds, x0.shape[1], steps + 1, model.n_dof)
+    xs = wp.zeros(shape, dtype=model.scalar, device=model.device)
+    vs = wp.zeros(shape, dtype=model.scalar, device=model.device)
+    wp.copy(xs[:, :, 0], x0)
+    wp.copy(vs[:, :, 0], v0)
     return xs, vs
 
 
@@ -237,10 +244,7 @@ def rollout_closed_loop(
     s, n = model.n_seeds, model.n_dof
     us = wp.zeros((s, b, steps, n), dtype=model.scalar, device=model.device)
     _check(model, x0, v0, us, substeps, method)
-    xs = wp.zeros((s, b, steps + 1, n), dtype=model.scalar, device=model.device)
-    vs = wp.zeros((s, b, steps + 1, n), dtype=model.scalar, device=model.device)
-    wp.copy(xs[:, :, 0], x0)
-    wp.copy(vs[:, :, 0], v0)
+    xs, vs = _trajectory(model, x0, v0, steps)
     stepper = _Stepper(model, b, method)
     work = [stepper.z() for _ in range(4)]
     x, v, u = stepper.z(), stepper.z(), stepper.z()  # what the controller sees and writes
