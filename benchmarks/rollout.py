@@ -360,17 +360,22 @@ def _make_impls(names: list[str], notes: list[str], cores: int = 1) -> list[Impl
     return impls
 
 
-def _time(fn: Callable[[], Any], min_s: float = 0.5, max_reps: int = 5) -> float:
-    """Best wall time of up to max_reps calls (at least one, more while under min_s in total)
-    after a warm-up call: on a shared machine the best repetition is the least disturbed one
-    (e.g. by another framework's background compile threads), for every implementation alike."""
-    fn()  # warm-up (compiles)
-    times: list[float] = []
-    while len(times) < max_reps and sum(times) < min_s:
-        t0 = time.perf_counter()
+def _time(fns: list[Callable[[], Any]], min_s: float = 0.5, max_rounds: int = 5) -> list[float]:
+    """Best wall time of each fn over up to max_rounds rounds (at least one, more while a round
+    took under min_s), after a warm-up call of each (compiles). Each round calls every fn once, so
+    a slow phase of this shared VM (measured: the same launch 1.5-2x slower for minutes) hits
+    every implementation alike; the best round of each is its least disturbed one."""
+    for fn in fns:
         fn()
-        times.append(time.perf_counter() - t0)
-    return min(times)
+    times: list[list[float]] = [[] for _ in fns]
+    for _ in range(max_rounds):
+        for fn, ts in zip(fns, times, strict=True):
+            t0 = time.perf_counter()
+            fn()
+            ts.append(time.perf_counter() - t0)
+        if min(sum(ts) for ts in times) >= min_s:
+            break
+    return [min(ts) for ts in times]
 
 
 def run(quick: bool, names: list[str], cores: int) -> dict[str, Any]:
@@ -396,10 +401,8 @@ def run(quick: bool, names: list[str], cores: int) -> dict[str, Any]:
                 )
         for batch in batches:
             q0, qd0, tau = _states(n, batch, steps)
-            for impl in impls:
-                sec = _time(
-                    lambda impl=impl, a=(q0, qd0, tau): impl.rollout(*a), max_reps=1 if batch >= 4096 else 3
-                )
+            fns = [lambda impl=impl, a=(q0, qd0, tau): impl.rollout(*a) for impl in impls]
+            for impl, sec in zip(impls, _time(fns, max_rounds=2 if batch >= 4096 else 3), strict=True):
                 row = {
                     "impl": impl.name,
                     "n": n,
@@ -414,10 +417,9 @@ def run(quick: bool, names: list[str], cores: int) -> dict[str, Any]:
         if (n, width) == (2, 64):
             q0, qd0, tau = _states(n, 1024, 10, seed=3)
             target = q0[:, :, None, :] + 0.0 * np.zeros((1, 1, 11, 1), np.float32)
-            for impl in impls:
-                if isinstance(impl, NumpyImpl):
-                    continue
-                sec = _time(lambda impl=impl, a=(q0, qd0, tau, target): impl.train_step(*a), max_reps=2)
+            trainable = [impl for impl in impls if not isinstance(impl, NumpyImpl)]
+            fns = [lambda impl=impl, a=(q0, qd0, tau, target): impl.train_step(*a) for impl in trainable]
+            for impl, sec in zip(trainable, _time(fns, max_rounds=3), strict=True):
                 train.append(
                     {"impl": impl.name, "batch": 1024, "steps": 10, "cores": cores, "seconds_per_step": sec}
                 )

@@ -159,6 +159,23 @@ def test_launch_paths_match_reference(depth: int, b: int, shared: bool, dt: str)
     _close(_T(wm.inverse(c(q), c(qd), c(qdd_ref))), tau, dtype)
 
 
+@pytest.mark.parametrize(
+    ("n", "act", "b"), [(1, "tanh", 1), (2, "softplus", 2), (4, "softplus", 1), (7, "tanh", 2)]
+)
+@pytest.mark.parametrize("dt", ["f32", "f64"])
+def test_single_state_path_matches_reference(n: int, act: str, b: int, dt: str) -> None:
+    """The one-state-per-thread kernels (B <= row_path_max_states, width a multiple of 16) give
+    the reference forward and inverse, sin/cos features included."""
+    dtype = torch.float32 if dt == "f32" else torch.float64
+    ref, wm = _pair(_spec(n, act, width=32), "lagrangian", dtype)
+    assert wm._row_path(b)
+    q, qd, tau = _states(2, b, n, seed=9)
+    c = lambda t: _W(t.to(dtype))  # noqa: E731
+    qdd_ref = ref.forward(q, qd, tau)
+    _close(_T(wm.forward(c(q), c(qd), c(tau))), qdd_ref, dtype)
+    _close(_T(wm.inverse(c(q), c(qd), c(qdd_ref))), tau, dtype)
+
+
 # --------------------------------------------------------------------------- adjoints
 def _autograd(loss: torch.Tensor, inputs: list[torch.Tensor]) -> list[torch.Tensor]:
     got = torch.autograd.grad(loss, inputs, allow_unused=True)
@@ -443,3 +460,20 @@ def test_recorded_call_equals_direct_call(kind: str, what: str) -> None:
     assert torch.equal(got, want)
     wp.copy(rec.x, _W(q + 0.1))  # a second run sees the new inputs
     assert not torch.equal(_T(rec.run()), want)
+
+
+@pytest.mark.parametrize("n_states", [1, 5])
+def test_recorded_call_sees_in_place_weight_updates(n_states: int) -> None:
+    """A captured call reads the weights at each run (a torch optimiser updates them in place);
+    n_states = 1 takes the single-state path."""
+    spec = _spec(2, "softplus", width=32)
+    params = init_params(spec, [3], torch.float32)
+    wm = StructuredModel(spec, {k: _W(v) for k, v in params.items()}, "lagrangian")
+    rec = wm.recorded("inverse", n_states=n_states)
+    for buf, val in zip((rec.x, rec.v, rec.a), _states(1, n_states, 2, seed=4), strict=True):
+        wp.copy(buf, _W(val.float()))
+    before = _T(rec.run())
+    wm.params["trunk_w1"].assign(wm.params["trunk_w1"].numpy() * 1.5)
+    after = _T(rec.run())
+    want = _T(wm.inverse(rec.x, rec.v, rec.a))
+    assert not torch.equal(before, after) and torch.equal(after, want)

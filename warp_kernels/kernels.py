@@ -40,24 +40,28 @@ from warp_kernels.hamiltonian_kernels import (
     ham_forward_bwd_kernel,
     ham_forward_kernel,
 )
+from warp_kernels.network_bwd_kernels import (
+    dense_act_blk_bwd_input_kernel,
+    dense_blk_bwd_input_kernel,
+    dense_blk_bwd_weights_kernel,
+    dense_blk_bwd_weights_strip_kernel,
+    features_blk_bwd_kernel,
+    pack_blk_kernel,
+)
 from warp_kernels.network_kernels import (
     CPU_FLAGS,
     LANES,
     _mlp2_block,
-    act_blk_bwd_kernel,
-    dense_blk_bwd_input_kernel,
-    dense_blk_bwd_weights_kernel,
     dense_blk_fwd_kernel,
-    features_blk_bwd_kernel,
     features_blk_fwd_kernel,
     mlp2_blk_fwd_kernel,
-    pack_blk_kernel,
     unpack_blk_kernel,
 )
 
 wp.set_module_options({"enable_backward": False, "cpu_compiler_flags": CPU_FLAGS})
 
 VEC_WS_ROWS = 7  # rows of the dynamics workspace vec_ws [S, B, 7, n] (see the module docstring)
+EW_STATES = 32  # states per thread in the element-wise kernels (elementwise_dim)
 
 
 @wp.func
@@ -548,37 +552,30 @@ def pd_energy_bwd_kernel(
 
 
 # ----------------------------------------------------------------------------- element-wise
+def elementwise_dim(n_seeds: int, n_states: int) -> tuple[int, int]:
+    """Launch dim of the element-wise kernels below: thread per (seed, chunk of EW_STATES states);
+    a thread per element measured ~35 ns of overhead each, more than the arithmetic."""
+    return (n_seeds, (n_states + EW_STATES - 1) // EW_STATES)
+
+
 @wp.kernel
 def axpy_kernel(
     x_in: wp.array3d(dtype=Any), k_in: wp.array3d(dtype=Any), h: Any, y_out: wp.array3d(dtype=Any)
 ):
-    """y = x + h k, element-wise over [S, B, n] (views allowed)."""
-    s, b, j = wp.tid()
-    y_out[s, b, j] = x_in[s, b, j] + h * k_in[s, b, j]
+    """y = x + h k, element-wise over [S, B, n] (views allowed); dim ``elementwise_dim``."""
+    s, c = wp.tid()
+    for b in range(c * EW_STATES, wp.min(c * EW_STATES + EW_STATES, x_in.shape[1])):
+        for j in range(x_in.shape[2]):
+            y_out[s, b, j] = x_in[s, b, j] + h * k_in[s, b, j]
 
 
 @wp.kernel
 def accumulate_kernel(x_in: wp.array3d(dtype=Any), h: Any, y_inout: wp.array3d(dtype=Any)):
     """y += h x, element-wise (the adjoint of axpy); y_inout is read and written."""
-    s, b, j = wp.tid()
-    y_inout[s, b, j] = y_inout[s, b, j] + h * x_in[s, b, j]
-
-
-@wp.kernel
-def rk4_combine_kernel(
-    x_in: wp.array3d(dtype=Any),
-    k1_in: wp.array3d(dtype=Any),
-    k2_in: wp.array3d(dtype=Any),
-    k3_in: wp.array3d(dtype=Any),
-    k4_in: wp.array3d(dtype=Any),
-    h: Any,
-    y_out: wp.array3d(dtype=Any),
-):
-    """y = x + h/6 (k1 + 2 k2 + 2 k3 + k4)."""
-    s, b, j = wp.tid()
-    two = x_in.dtype(2.0)
-    ksum = k1_in[s, b, j] + two * k2_in[s, b, j] + two * k3_in[s, b, j] + k4_in[s, b, j]
-    y_out[s, b, j] = x_in[s, b, j] + h / x_in.dtype(6.0) * ksum
+    s, c = wp.tid()
+    for b in range(c * EW_STATES, wp.min(c * EW_STATES + EW_STATES, x_in.shape[1])):
+        for j in range(x_in.shape[2]):
+            y_inout[s, b, j] = y_inout[s, b, j] + h * x_in[s, b, j]
 
 
 @wp.kernel
@@ -592,9 +589,11 @@ def axpy_pair_kernel(
     v_out: wp.array3d(dtype=Any),
 ):
     """x' = x + h kx and v' = v + h kv in one launch (an RK4 / Euler stage update)."""
-    s, b, j = wp.tid()
-    x_out[s, b, j] = x_in[s, b, j] + h * kx_in[s, b, j]
-    v_out[s, b, j] = v_in[s, b, j] + h * kv_in[s, b, j]
+    s, c = wp.tid()
+    for b in range(c * EW_STATES, wp.min(c * EW_STATES + EW_STATES, x_in.shape[1])):
+        for j in range(x_in.shape[2]):
+            x_out[s, b, j] = x_in[s, b, j] + h * kx_in[s, b, j]
+            v_out[s, b, j] = v_in[s, b, j] + h * kv_in[s, b, j]
 
 
 @wp.kernel
@@ -613,23 +612,26 @@ def rk4_combine_pair_kernel(
     x_out: wp.array3d(dtype=Any),
     v_out: wp.array3d(dtype=Any),
 ):
-    """rk4_combine_kernel for x and v in one launch."""
-    s, b, j = wp.tid()
+    """y = y0 + h/6 (k1 + 2 k2 + 2 k3 + k4) for the positions x and the velocities v."""
+    s, c = wp.tid()
     two = x_in.dtype(2.0)
-    c = h / x_in.dtype(6.0)
-    kx = kx1_in[s, b, j] + two * kx2_in[s, b, j] + two * kx3_in[s, b, j] + kx4_in[s, b, j]
-    kv = kv1_in[s, b, j] + two * kv2_in[s, b, j] + two * kv3_in[s, b, j] + kv4_in[s, b, j]
-    x_out[s, b, j] = x_in[s, b, j] + c * kx
-    v_out[s, b, j] = v_in[s, b, j] + c * kv
+    w = h / x_in.dtype(6.0)
+    for b in range(c * EW_STATES, wp.min(c * EW_STATES + EW_STATES, x_in.shape[1])):
+        for j in range(x_in.shape[2]):
+            kx = kx1_in[s, b, j] + two * kx2_in[s, b, j] + two * kx3_in[s, b, j] + kx4_in[s, b, j]
+            kv = kv1_in[s, b, j] + two * kv2_in[s, b, j] + two * kv3_in[s, b, j] + kv4_in[s, b, j]
+            x_out[s, b, j] = x_in[s, b, j] + w * kx
+            v_out[s, b, j] = v_in[s, b, j] + w * kv
 
 
 ALL_KERNELS = (
     features_blk_fwd_kernel,
     features_blk_bwd_kernel,
     dense_blk_fwd_kernel,
-    act_blk_bwd_kernel,
+    dense_act_blk_bwd_input_kernel,
     dense_blk_bwd_input_kernel,
     dense_blk_bwd_weights_kernel,
+    dense_blk_bwd_weights_strip_kernel,
     unpack_blk_kernel,
     mlp2_blk_fwd_kernel,
     pack_blk_kernel,
@@ -646,7 +648,6 @@ ALL_KERNELS = (
     pd_energy_bwd_kernel,
     axpy_kernel,
     accumulate_kernel,
-    rk4_combine_kernel,
     axpy_pair_kernel,
     rk4_combine_pair_kernel,
 )

@@ -1,9 +1,10 @@
 """Warp kernels of the networks of the structured DeLaN / HNN models: features, dense layers with
-their forward-mode tangents, the fused depth-2 network, and their hand-written adjoints.
+their forward-mode tangents and the fused depth-2 network; their hand-written adjoints live in
+:mod:`warp_kernels.network_bwd_kernels`.
 
-The dynamics kernels that consume these outputs live in :mod:`warp_kernels.kernels`; both files use
-the same module options (``enable_backward`` off, :data:`CPU_FLAGS`). Layout and conventions are
-described in :mod:`warp_kernels.kernels`.
+The dynamics kernels that consume these outputs live in :mod:`warp_kernels.kernels`; all three files
+use the same module options (``enable_backward`` off, :data:`CPU_FLAGS`). Layout and conventions
+are described in :mod:`warp_kernels.kernels`.
 """
 
 from __future__ import annotations
@@ -29,9 +30,15 @@ wp.set_module_options({"enable_backward": False, "cpu_compiler_flags": CPU_FLAGS
 ACT_IDENTITY = 0
 ACT_SOFTPLUS = 1
 ACT_TANH = 2
-ROWS_PER_THREAD = 4  # rows per thread in dense_blk_bwd_input/weights kernels (hard-coded there)
 FWD_ROWS = 8  # output rows per thread in dense_blk_fwd_kernel (hard-coded there)
+# Adjoint kernels (network_bwd_kernels; the counts are hard-coded there):
+ROWS_PER_THREAD = 4  # inputs / rows per thread in dense_blk_bwd_input/weights kernels
 WGRAD_CHUNK = 8  # lane blocks per thread in dense_blk_bwd_weights_kernel (128 states)
+STRIP_ROWS = 2  # rows per thread in dense_blk_bwd_weights_strip_kernel
+STRIP_INPUTS = 8  # inputs per thread there (n_in % 8 == 0) and in dense_act_blk_bwd_input_kernel
+# Lane blocks per thread there: as many as keep the chunk's inputs h, jh within ~this many bytes
+# (L2; measured best: ~32 blocks at n = 2, width 64; ~8 at n = 4, width 128), 4 to 64.
+STRIP_CACHE_BYTES = 384 * 1024
 LANES = 16  # states per lane vector in the network kernels (AVX-512: 16 float32)
 
 
@@ -68,30 +75,6 @@ def _act_slope_vec(z: Any, kind: int):
         for lane in range(wp.static(LANES)):
             d[lane] = one
     return h, d
-
-
-@wp.func
-def _slope_curv_vec(z: Any, kind: int):
-    """(act'(z), act''(z)) lane-wise (see _act_slope_vec)."""
-    d = z
-    c = z
-    one = z.dtype(1.0)
-    if kind == 1:
-        for lane in range(wp.static(LANES)):
-            _, r = softplus_slope(z[lane])
-            d[lane] = r
-            c[lane] = r * (one - r)
-    elif kind == 2:
-        for lane in range(wp.static(LANES)):
-            t = tanh_fast(z[lane])
-            dt = one - t * t
-            d[lane] = dt
-            c[lane] = z.dtype(-2.0) * t * dt
-    else:
-        for lane in range(wp.static(LANES)):
-            d[lane] = one
-            c[lane] = z.dtype(0.0)
-    return d, c
 
 
 # ----------------------------------------------------------------------------- features
@@ -150,40 +133,6 @@ def features_blk_fwd_kernel(
     """x(q) [S, NB, n_in] and dx/dq [S, NB, n, n_in] in lane blocks; thread per (s, block)."""
     s, blk = wp.tid()
     _features_block(s, blk, blk, q_in, sincos_in, ones_blk_in, x_blk_out, jx_blk_out)
-
-
-@wp.kernel
-def features_blk_bwd_kernel(
-    q_in: wp.array3d(dtype=Any),
-    sincos_in: wp.array(dtype=wp.int32),
-    adj_x_blk_in: wp.array3d(dtype=Any),
-    adj_jx_blk_in: wp.array4d(dtype=Any),
-    adj_q_out: wp.array3d(dtype=Any),
-):
-    """Adjoint of features_blk_fwd_kernel: adj_q += adj_x . dx/dq + adj_jx . d(dx/dq)/dq."""
-    s, blk = wp.tid()
-    n = q_in.shape[2]
-    nb = q_in.shape[1]
-    for lane in range(wp.static(LANES)):
-        b = blk * LANES + lane
-        if b < nb:
-            f = int(0)  # noqa: UP018
-            for j in range(n):
-                qj = q_in[s, b, j]
-                if sincos_in[j] != 0:
-                    sj = wp.sin(qj)
-                    cj = wp.cos(qj)
-                    adj = adj_x_blk_in[s, blk, f][lane] * cj - adj_x_blk_in[s, blk, f + 1][lane] * sj
-                    adj = (
-                        adj
-                        - adj_jx_blk_in[s, blk, j, f][lane] * sj
-                        - adj_jx_blk_in[s, blk, j, f + 1][lane] * cj
-                    )
-                    adj_q_out[s, b, j] = adj_q_out[s, b, j] + adj
-                    f = f + 2
-                else:
-                    adj_q_out[s, b, j] = adj_q_out[s, b, j] + adj_x_blk_in[s, blk, f][lane]
-                    f = f + 1
 
 
 # ----------------------------------------------------------------------------- dense layers
@@ -330,242 +279,6 @@ def dense_blk_fwd_kernel(
         s, blk, og, w_in, b_in, ones_blk_in, h_blk_in, jh_blk_in, act_out,
         z_blk_out, jz_blk_out, h_blk_out, jh_blk_out,
     )  # fmt: skip
-
-
-@wp.kernel
-def act_blk_bwd_kernel(
-    z_blk_in: wp.array3d(dtype=Any),
-    jz_blk_in: wp.array4d(dtype=Any),
-    act_in: int,
-    adj_h_blk_in: wp.array3d(dtype=Any),
-    adj_jh_blk_in: wp.array4d(dtype=Any),
-    adj_z_blk_out: wp.array3d(dtype=Any),
-    adj_jz_blk_out: wp.array4d(dtype=Any),
-):
-    """Adjoint of (h, jh) = (act(z), act'(z) jz) w.r.t. (z, jz) (overwrites); per (s, block, row)."""
-    s, blk, o = wp.tid()
-    n = jz_blk_in.shape[2]
-    z = z_blk_in[s, blk, o]
-    da, dda = _slope_curv_vec(z, act_in)
-    t = z - z
-    for k in range(n):
-        a = adj_jh_blk_in[s, blk, k, o]
-        t = t + wp.cw_mul(a, jz_blk_in[s, blk, k, o])
-        adj_jz_blk_out[s, blk, k, o] = wp.cw_mul(da, a)
-    adj_z_blk_out[s, blk, o] = wp.cw_mul(da, adj_h_blk_in[s, blk, o]) + wp.cw_mul(dda, t)
-
-
-@wp.kernel
-def dense_blk_bwd_input_kernel(
-    w_in: wp.array3d(dtype=Any),
-    adj_z_blk_in: wp.array3d(dtype=Any),
-    adj_jz_blk_in: wp.array4d(dtype=Any),
-    accumulate: int,
-    adj_h_blk_out: wp.array3d(dtype=Any),
-    adj_jh_blk_out: wp.array4d(dtype=Any),
-):
-    """adj_h (+)= W^T adj_z, adj_jh (+)= W^T adj_jz (accumulate = 0 overwrites, so the buffers
-    need no zeroing), four inputs per thread (s, block, input group)."""
-    s, blk, ig = wp.tid()
-    n_out = w_in.shape[1]
-    n_in = w_in.shape[2]
-    n = adj_jz_blk_in.shape[2]
-    i0 = ig * 4
-    i1 = wp.min(i0 + 1, n_in - 1)
-    i2 = wp.min(i0 + 2, n_in - 1)
-    i3 = wp.min(i0 + 3, n_in - 1)
-    zero = adj_z_blk_in[s, blk, 0] * w_in.dtype(0.0)
-    u0 = zero + zero
-    u1 = zero + zero
-    u2 = zero + zero
-    u3 = zero + zero
-    if accumulate != 0:
-        u0 = adj_h_blk_out[s, blk, i0]
-        u1 = adj_h_blk_out[s, blk, i1]
-        u2 = adj_h_blk_out[s, blk, i2]
-        u3 = adj_h_blk_out[s, blk, i3]
-    for o in range(n_out):
-        a = adj_z_blk_in[s, blk, o]
-        u0 = u0 + w_in[s, o, i0] * a
-        u1 = u1 + w_in[s, o, i1] * a
-        u2 = u2 + w_in[s, o, i2] * a
-        u3 = u3 + w_in[s, o, i3] * a
-    adj_h_blk_out[s, blk, i0] = u0
-    if i0 + 1 < n_in:
-        adj_h_blk_out[s, blk, i1] = u1
-    if i0 + 2 < n_in:
-        adj_h_blk_out[s, blk, i2] = u2
-    if i0 + 3 < n_in:
-        adj_h_blk_out[s, blk, i3] = u3
-    for k in range(n):
-        v0 = zero + zero
-        v1 = zero + zero
-        v2 = zero + zero
-        v3 = zero + zero
-        if accumulate != 0:
-            v0 = adj_jh_blk_out[s, blk, k, i0]
-            v1 = adj_jh_blk_out[s, blk, k, i1]
-            v2 = adj_jh_blk_out[s, blk, k, i2]
-            v3 = adj_jh_blk_out[s, blk, k, i3]
-        for o in range(n_out):
-            a = adj_jz_blk_in[s, blk, k, o]
-            v0 = v0 + w_in[s, o, i0] * a
-            v1 = v1 + w_in[s, o, i1] * a
-            v2 = v2 + w_in[s, o, i2] * a
-            v3 = v3 + w_in[s, o, i3] * a
-        adj_jh_blk_out[s, blk, k, i0] = v0
-        if i0 + 1 < n_in:
-            adj_jh_blk_out[s, blk, k, i1] = v1
-        if i0 + 2 < n_in:
-            adj_jh_blk_out[s, blk, k, i2] = v2
-        if i0 + 3 < n_in:
-            adj_jh_blk_out[s, blk, k, i3] = v3
-
-
-@wp.func
-def _store_weight_adjoints(
-    s: int,
-    o: int,
-    i0: int,
-    one: Any,
-    a0: Any,
-    a1: Any,
-    a2: Any,
-    a3: Any,
-    adj_w_out: wp.array3d(dtype=Any),
-):
-    """adj_W[s, o, i0 .. i0 + 3] += lane sums of a0 .. a3 (rows o >= rows and i >= n_in skipped)."""
-    n_in = adj_w_out.shape[2]
-    if o < adj_w_out.shape[1]:
-        wp.atomic_add(adj_w_out, s, o, i0, wp.dot(a0, one))
-        if i0 + 1 < n_in:
-            wp.atomic_add(adj_w_out, s, o, i0 + 1, wp.dot(a1, one))
-        if i0 + 2 < n_in:
-            wp.atomic_add(adj_w_out, s, o, i0 + 2, wp.dot(a2, one))
-        if i0 + 3 < n_in:
-            wp.atomic_add(adj_w_out, s, o, i0 + 3, wp.dot(a3, one))
-
-
-@wp.kernel
-def dense_blk_bwd_weights_kernel(
-    h_blk_in: wp.array3d(dtype=Any),
-    jh_blk_in: wp.array4d(dtype=Any),
-    ones_blk_in: wp.array(dtype=Any),
-    adj_z_blk_in: wp.array3d(dtype=Any),
-    adj_jz_blk_in: wp.array4d(dtype=Any),
-    chunk_blocks: int,
-    adj_w_out: wp.array3d(dtype=Any),
-    adj_b_out: wp.array2d(dtype=Any),
-):
-    """adj_W += sum_b adj_z h^T + adj_jz jh^T, adj_b += sum_b adj_z, for a 4 x 4 tile of W (each
-    loaded lane vector feeds four FMAs) over one chunk of chunk_blocks lane blocks (the chunk's
-    activations stay in cache for all tiles); thread per (s, chunk, output group, input group),
-    partial sums added atomically. Padding lanes carry zero adjoints, so they add nothing."""
-    s, chunk, og, ig = wp.tid()
-    rows = adj_w_out.shape[1]
-    n_in = adj_w_out.shape[2]
-    nblk = h_blk_in.shape[1]
-    n = jh_blk_in.shape[2]
-    o0 = og * 4
-    o1 = wp.min(o0 + 1, rows - 1)
-    o2 = wp.min(o0 + 2, rows - 1)
-    o3 = wp.min(o0 + 3, rows - 1)
-    i0 = ig * 4
-    i1 = wp.min(i0 + 1, n_in - 1)
-    i2 = wp.min(i0 + 2, n_in - 1)
-    i3 = wp.min(i0 + 3, n_in - 1)
-    one = ones_blk_in[0]
-    zero = one * adj_w_out.dtype(0.0)
-    c00 = wp.cw_mul(zero, one)
-    c01 = wp.cw_mul(zero, one)
-    c02 = wp.cw_mul(zero, one)
-    c03 = wp.cw_mul(zero, one)
-    c10 = wp.cw_mul(zero, one)
-    c11 = wp.cw_mul(zero, one)
-    c12 = wp.cw_mul(zero, one)
-    c13 = wp.cw_mul(zero, one)
-    c20 = wp.cw_mul(zero, one)
-    c21 = wp.cw_mul(zero, one)
-    c22 = wp.cw_mul(zero, one)
-    c23 = wp.cw_mul(zero, one)
-    c30 = wp.cw_mul(zero, one)
-    c31 = wp.cw_mul(zero, one)
-    c32 = wp.cw_mul(zero, one)
-    c33 = wp.cw_mul(zero, one)
-    b0 = wp.cw_mul(zero, one)
-    b1 = wp.cw_mul(zero, one)
-    b2 = wp.cw_mul(zero, one)
-    b3 = wp.cw_mul(zero, one)
-    blk0 = chunk * chunk_blocks
-    blk1 = wp.min(blk0 + chunk_blocks, nblk)
-    for blk in range(blk0, blk1):  # values: adj_z h^T
-        a0 = adj_z_blk_in[s, blk, o0]
-        a1 = adj_z_blk_in[s, blk, o1]
-        a2 = adj_z_blk_in[s, blk, o2]
-        a3 = adj_z_blk_in[s, blk, o3]
-        x0 = h_blk_in[s, blk, i0]
-        x1 = h_blk_in[s, blk, i1]
-        x2 = h_blk_in[s, blk, i2]
-        x3 = h_blk_in[s, blk, i3]
-        c00 = c00 + wp.cw_mul(a0, x0)
-        c01 = c01 + wp.cw_mul(a0, x1)
-        c02 = c02 + wp.cw_mul(a0, x2)
-        c03 = c03 + wp.cw_mul(a0, x3)
-        c10 = c10 + wp.cw_mul(a1, x0)
-        c11 = c11 + wp.cw_mul(a1, x1)
-        c12 = c12 + wp.cw_mul(a1, x2)
-        c13 = c13 + wp.cw_mul(a1, x3)
-        c20 = c20 + wp.cw_mul(a2, x0)
-        c21 = c21 + wp.cw_mul(a2, x1)
-        c22 = c22 + wp.cw_mul(a2, x2)
-        c23 = c23 + wp.cw_mul(a2, x3)
-        c30 = c30 + wp.cw_mul(a3, x0)
-        c31 = c31 + wp.cw_mul(a3, x1)
-        c32 = c32 + wp.cw_mul(a3, x2)
-        c33 = c33 + wp.cw_mul(a3, x3)
-    for blk in range(blk0, blk1):  # tangents: adj_jz jh^T
-        for k in range(n):
-            a0 = adj_jz_blk_in[s, blk, k, o0]
-            a1 = adj_jz_blk_in[s, blk, k, o1]
-            a2 = adj_jz_blk_in[s, blk, k, o2]
-            a3 = adj_jz_blk_in[s, blk, k, o3]
-            x0 = jh_blk_in[s, blk, k, i0]
-            x1 = jh_blk_in[s, blk, k, i1]
-            x2 = jh_blk_in[s, blk, k, i2]
-            x3 = jh_blk_in[s, blk, k, i3]
-            c00 = c00 + wp.cw_mul(a0, x0)
-            c01 = c01 + wp.cw_mul(a0, x1)
-            c02 = c02 + wp.cw_mul(a0, x2)
-            c03 = c03 + wp.cw_mul(a0, x3)
-            c10 = c10 + wp.cw_mul(a1, x0)
-            c11 = c11 + wp.cw_mul(a1, x1)
-            c12 = c12 + wp.cw_mul(a1, x2)
-            c13 = c13 + wp.cw_mul(a1, x3)
-            c20 = c20 + wp.cw_mul(a2, x0)
-            c21 = c21 + wp.cw_mul(a2, x1)
-            c22 = c22 + wp.cw_mul(a2, x2)
-            c23 = c23 + wp.cw_mul(a2, x3)
-            c30 = c30 + wp.cw_mul(a3, x0)
-            c31 = c31 + wp.cw_mul(a3, x1)
-            c32 = c32 + wp.cw_mul(a3, x2)
-            c33 = c33 + wp.cw_mul(a3, x3)
-    _store_weight_adjoints(s, o0, i0, one, c00, c01, c02, c03, adj_w_out)
-    _store_weight_adjoints(s, o0 + 1, i0, one, c10, c11, c12, c13, adj_w_out)
-    _store_weight_adjoints(s, o0 + 2, i0, one, c20, c21, c22, c23, adj_w_out)
-    _store_weight_adjoints(s, o0 + 3, i0, one, c30, c31, c32, c33, adj_w_out)
-    if ig == 0:  # bias: its own loop (kept out of the FMA loop, where it spilled)
-        for blk in range(blk0, blk1):
-            b0 = b0 + adj_z_blk_in[s, blk, o0]
-            b1 = b1 + adj_z_blk_in[s, blk, o1]
-            b2 = b2 + adj_z_blk_in[s, blk, o2]
-            b3 = b3 + adj_z_blk_in[s, blk, o3]
-        wp.atomic_add(adj_b_out, s, o0, wp.dot(b0, one))
-        if o0 + 1 < rows:
-            wp.atomic_add(adj_b_out, s, o0 + 1, wp.dot(b1, one))
-        if o0 + 2 < rows:
-            wp.atomic_add(adj_b_out, s, o0 + 2, wp.dot(b2, one))
-        if o0 + 3 < rows:
-            wp.atomic_add(adj_b_out, s, o0 + 3, wp.dot(b3, one))
 
 
 @wp.func
@@ -716,31 +429,3 @@ def mlp2_blk_fwd_kernel(
         z1_blk_out, jz1_blk_out, h1_blk_out, jh1_blk_out, z2_blk_out, jz2_blk_out, h2_blk_out,
         jh2_blk_out, head_out, jhead_out,
     )  # fmt: skip
-
-
-@wp.kernel
-def pack_blk_kernel(
-    z_in: wp.array3d(dtype=Any),
-    jz_in: wp.array4d(dtype=Any),
-    ones_blk_in: wp.array(dtype=Any),
-    z_blk_out: wp.array3d(dtype=Any),
-    jz_blk_out: wp.array4d(dtype=Any),
-):
-    """Per-state [S, B, rows] / [S, B, n, rows] -> lane blocks (padding lanes 0); per (s, block, row)."""
-    s, blk, r = wp.tid()
-    nb = z_in.shape[1]
-    n = jz_in.shape[2]
-    zero = ones_blk_in[0] * z_in.dtype(0.0)
-    v = zero
-    for lane in range(wp.static(LANES)):
-        b = blk * LANES + lane
-        if b < nb:
-            v[lane] = z_in[s, b, r]
-    z_blk_out[s, blk, r] = v
-    for k in range(n):
-        v = zero
-        for lane in range(wp.static(LANES)):
-            b = blk * LANES + lane
-            if b < nb:
-                v[lane] = jz_in[s, b, k, r]
-        jz_blk_out[s, blk, k, r] = v

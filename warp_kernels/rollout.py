@@ -22,6 +22,7 @@ from dataclasses import dataclass
 
 import warp as wp
 
+from warp_kernels import kernels as K
 from warp_kernels.errors import KernelShapeError
 from warp_kernels.structured import StructuredModel, check_array
 
@@ -64,7 +65,7 @@ class _Stepper:
             return wp.zeros((s, b, n), dtype=model.scalar, device=model.device)
 
         self.z = z
-        self.dim = (s, b, n)
+        self.dim = K.elementwise_dim(s, b)
         self.stages = [_Stage(z(), z(), z(), z()) for _ in range(4)]
         self.adj_kx, self.adj_kv = [z() for _ in range(4)], [z() for _ in range(4)]
         self.adj_sx, self.adj_sv = z(), z()
@@ -183,9 +184,9 @@ def rollout(
     t_steps = tau.shape[2]
     xs, vs = _trajectory(model, x0, v0, t_steps)
     stepper = _Stepper(model, b, method)
-    work = [stepper.z() for _ in range(4)]
+    sub = _SubStep(stepper, x0, v0, dt / substeps)
     for t in range(t_steps):
-        _advance(stepper, xs, vs, t, tau[:, :, t], dt, substeps, work)
+        _advance(sub, xs, vs, t, tau[:, :, t], substeps)
     return xs, vs
 
 
@@ -199,21 +200,43 @@ def _trajectory(model: StructuredModel, x0: wp.array, v0: wp.array, steps: int) 
     return xs, vs
 
 
-def _advance(stepper: _Stepper, xs, vs, t: int, u, dt: float, substeps: int, work: list) -> None:
-    """Trajectory step t -> t + 1 (``xs, vs [S, B, T+1, n]``) in ``substeps`` forward-only sub-steps
-    with torque ``u`` held; ``work`` holds four scratch states."""
-    h = dt / substeps
-    if substeps == 1:  # straight from one trajectory slice to the next (strided views)
-        stepper.step(xs[:, :, t], vs[:, :, t], u, h, xs[:, :, t + 1], vs[:, :, t + 1], keep=False)
-        return
-    xa, va, xb, vb = work
-    wp.copy(xa, xs[:, :, t])
-    wp.copy(va, vs[:, :, t])
+class _SubStep:
+    """A forward-only sub-step of h seconds in place on the state (x, v) with torque u, all fixed
+    [S, B, n] buffers. On the CPU its launches are captured once into a Warp graph: a replay skips
+    Warp's Python argument packing (~0.3 us per kernel argument per launch, ~150 us per RK4 step)."""
+
+    def __init__(self, stepper: _Stepper, x0: wp.array, v0: wp.array, h: float) -> None:
+        self.stepper, self.h = stepper, h
+        self.x, self.v, self.u = stepper.z(), stepper.z(), stepper.z()
+        wp.copy(self.x, x0)
+        wp.copy(self.v, v0)
+        self.graph = None
+        if stepper.m.device.is_cpu:
+            self._step()  # allocates the model's workspaces outside the capture
+            wp.copy(self.x, x0)
+            wp.copy(self.v, v0)
+            with wp.ScopedCapture(device=stepper.m.device) as capture:
+                self._step()
+            self.graph = capture.graph
+
+    def _step(self) -> None:
+        self.stepper.step(self.x, self.v, self.u, self.h, self.x, self.v, keep=False)
+
+    def __call__(self) -> None:
+        if self.graph is not None:
+            wp.capture_launch(self.graph)
+        else:
+            self._step()
+
+
+def _advance(sub: _SubStep, xs: wp.array, vs: wp.array, t: int, u: wp.array, substeps: int) -> None:
+    """Trajectory step t -> t + 1 (``xs, vs [S, B, T+1, n]``, step t already in ``sub``'s state) in
+    ``substeps`` sub-steps with torque ``u`` held."""
+    wp.copy(sub.u, u)
     for _ in range(substeps):
-        stepper.step(xa, va, u, h, xb, vb, keep=False)
-        xa, xb, va, vb = xb, xa, vb, va
-    wp.copy(xs[:, :, t + 1], xa)
-    wp.copy(vs[:, :, t + 1], va)
+        sub()
+    wp.copy(xs[:, :, t + 1], sub.x)
+    wp.copy(vs[:, :, t + 1], sub.v)
 
 
 Controller = Callable[[int, wp.array, wp.array, wp.array], None]
@@ -245,16 +268,15 @@ def rollout_closed_loop(
     us = wp.zeros((s, b, steps, n), dtype=model.scalar, device=model.device)
     _check(model, x0, v0, us, substeps, method)
     xs, vs = _trajectory(model, x0, v0, steps)
-    stepper = _Stepper(model, b, method)
-    work = [stepper.z() for _ in range(4)]
-    x, v, u = stepper.z(), stepper.z(), stepper.z()  # what the controller sees and writes
+    sub = _SubStep(_Stepper(model, b, method), x0, v0, dt / substeps)
+    x, v, u = sub.stepper.z(), sub.stepper.z(), sub.stepper.z()  # what the controller sees and writes
     for t in range(steps):
         wp.copy(x, xs[:, :, t])
         wp.copy(v, vs[:, :, t])
         controller(t, x, v, u)
         check_array("u_out", u, (s, b, n), model.scalar)
         wp.copy(us[:, :, t], u)
-        _advance(stepper, xs, vs, t, u, dt, substeps, work)
+        _advance(sub, xs, vs, t, u, substeps)
     return xs, vs, us
 
 
@@ -279,26 +301,54 @@ def rollout_vjp(
     s, t_steps, n = model.n_seeds, tau.shape[2], model.n_dof
     for name, arr in (("xs", xs), ("vs", vs), ("adj_xs", adj_xs), ("adj_vs", adj_vs)):
         check_array(name, arr, (s, b, t_steps + 1, n), model.scalar)
-    stepper = _Stepper(model, b, method)
-    h = dt / substeps
-    adj_x, adj_v = stepper.z(), stepper.z()
+    adj = _AdjointStep(_Stepper(model, b, method), dt / substeps, substeps)
     adj_tau = wp.zeros((s, b, t_steps, n), dtype=model.scalar, device=model.device)
-    sub_x = [stepper.z() for _ in range(substeps + 1)]
-    sub_v = [stepper.z() for _ in range(substeps + 1)]
-    tmp_x, tmp_v = stepper.z(), stepper.z()
-    wp.copy(adj_x, adj_xs[:, :, t_steps])
-    wp.copy(adj_v, adj_vs[:, :, t_steps])
+    wp.copy(adj.adj_x, adj_xs[:, :, t_steps])
+    wp.copy(adj.adj_v, adj_vs[:, :, t_steps])
     for t in range(t_steps - 1, -1, -1):
-        u = tau[:, :, t]
-        adj_u = stepper.z()
-        wp.copy(sub_x[0], xs[:, :, t])
-        wp.copy(sub_v[0], vs[:, :, t])
-        for j in range(substeps - 1):
-            stepper.step(sub_x[j], sub_v[j], u, h, sub_x[j + 1], sub_v[j + 1])
-        for j in range(substeps - 1, -1, -1):
-            stepper.step(sub_x[j], sub_v[j], u, h, tmp_x, tmp_v)  # refresh the stage states
-            stepper.step_vjp(u, h, adj_x, adj_v, adj_u)
-        wp.copy(adj_tau[:, :, t], adj_u)
-        stepper._acc(adj_xs[:, :, t], 1.0, adj_x)
-        stepper._acc(adj_vs[:, :, t], 1.0, adj_v)
-    return adj_x, adj_v, adj_tau
+        wp.copy(adj.x, xs[:, :, t])
+        wp.copy(adj.v, vs[:, :, t])
+        wp.copy(adj.u, tau[:, :, t])
+        adj()
+        wp.copy(adj_tau[:, :, t], adj.adj_u)
+        adj.stepper._acc(adj_xs[:, :, t], 1.0, adj.adj_x)
+        adj.stepper._acc(adj_vs[:, :, t], 1.0, adj.adj_v)
+    return adj.adj_x, adj.adj_v, adj_tau
+
+
+class _AdjointStep:
+    """The adjoint of one trajectory step on fixed [S, B, n] buffers: from the step's start state
+    (x, v) and torque u it recomputes the sub-steps' stages (checkpointing at step boundaries) and
+    back-propagates (adj_x, adj_v) from the step's end to its start, in place; adj_u = the torque
+    adjoint; the weight gradients accumulate. Captured into a Warp graph on the CPU (see _SubStep)."""
+
+    def __init__(self, stepper: _Stepper, h: float, substeps: int) -> None:
+        self.stepper, self.h, self.substeps = stepper, h, substeps
+        z = stepper.z
+        self.x, self.v, self.u = z(), z(), z()
+        self.adj_x, self.adj_v, self.adj_u = z(), z(), z()
+        self.sub_x, self.sub_v = [z() for _ in range(substeps)], [z() for _ in range(substeps)]
+        self.tmp_x, self.tmp_v = z(), z()
+        self.graph = None
+        if stepper.m.device.is_cpu:
+            self._step()  # zero adjoints: allocates the workspaces, adds exactly 0 to the grads
+            with wp.ScopedCapture(device=stepper.m.device) as capture:
+                self._step()
+            self.graph = capture.graph
+
+    def _step(self) -> None:
+        st, h, u, sx, sv = self.stepper, self.h, self.u, self.sub_x, self.sub_v
+        self.adj_u.zero_()
+        wp.copy(sx[0], self.x)
+        wp.copy(sv[0], self.v)
+        for j in range(self.substeps - 1):
+            st.step(sx[j], sv[j], u, h, sx[j + 1], sv[j + 1])
+        for j in range(self.substeps - 1, -1, -1):
+            st.step(sx[j], sv[j], u, h, self.tmp_x, self.tmp_v)  # refresh the stage states
+            st.step_vjp(u, h, self.adj_x, self.adj_v, self.adj_u)
+
+    def __call__(self) -> None:
+        if self.graph is not None:
+            wp.capture_launch(self.graph)
+        else:
+            self._step()

@@ -19,6 +19,7 @@ import warp as wp
 
 from warp_kernels import kernels as K
 from warp_kernels import network_kernels as NK
+from warp_kernels import row_kernels as RK
 from warp_kernels.errors import KernelShapeError
 from warp_kernels.spec import MLPSpec, head_size, net_names, param_shapes
 
@@ -40,7 +41,7 @@ def check_array(name: str, arr: Any, shape: tuple[int, ...], scalar: Any) -> Non
 @dataclass
 class _NetBuffers:
     """One network's buffers. Per layer, in lane blocks (values [S, NB, rows], tangents
-    [S, NB, n, rows] of LANES-vectors): pre-activation z, jz; output h, jh; and their adjoints.
+    [S, NB, n, rows] of LANES-vectors): pre-activation z, jz; output h, jh; adjoints adj_z, adj_jz.
     The head output and its adjoint also per state: head [S, B, rows (+ 2 n cached diagonal rows
     for a Cholesky head)], jhead [S, B, n, rows]."""
 
@@ -50,8 +51,6 @@ class _NetBuffers:
     jh: list[wp.array]
     adj_z: list[wp.array]
     adj_jz: list[wp.array]
-    adj_h: list[wp.array]
-    adj_jh: list[wp.array]
     head: wp.array
     jhead: wp.array
     adj_head: wp.array
@@ -79,8 +78,22 @@ class Workspace:
 
 
 @dataclass
+class RowWorkspace:
+    """Lane-vector weight views and per-state scratch of the single-state path (``row_kernels``)."""
+
+    views: list[wp.array]
+    scratch: list[wp.array]
+    head: wp.array
+    jhead: wp.array
+    ld: wp.array
+    ch: wp.array
+    vec: wp.array
+    tmp: list[wp.array]
+
+
+@dataclass
 class RecordedCall:
-    """Recorded launches over fixed buffers (see ``StructuredModel.recorded``).
+    """A captured evaluation over fixed buffers (see ``StructuredModel.recorded``).
 
     For the Hamiltonian "forward", ``out`` is pdot and ``other`` qdot."""
 
@@ -89,11 +102,10 @@ class RecordedCall:
     a: wp.array
     out: wp.array
     other: wp.array
-    cmds: list[tuple[Any, list[Any]]]
+    graph: Any
 
     def run(self) -> wp.array:
-        for cmd, _ in self.cmds:
-            cmd.launch()
+        wp.capture_launch(self.graph)
         return self.out
 
 
@@ -110,6 +122,10 @@ class StructuredModel:
     # launches, which measured ~5-10 % faster at B = 1024 (the per-state dynamics loop vectorises
     # worse inside the fused kernel).
     fuse_dynamics_max_states = 64
+    # Depth-2 shared-trunk DeLaN with at most this many states per seed: one thread per state with
+    # the lane vectors over a layer's rows (row_kernels), instead of 16 states per lane vector of
+    # which all but B are padding (control-loop latency).
+    row_path_max_states = 2
 
     def __init__(
         self,
@@ -149,41 +165,38 @@ class StructuredModel:
         ones = np.ones((1, NK.LANES), dtype=np.float32 if self.scalar == wp.float32 else np.float64)
         self._ones = wp.array(ones, dtype=self._vec, device=self.device)
         self._ws: dict[tuple[int, int], Workspace] = {}
-        self._recording: list[tuple[Any, list[Any]]] | None = None
 
     # ------------------------------------------------------------------ plumbing
     def _k(self, name: str) -> wp.Kernel:
-        return K.kernel_for(name, self.scalar)
+        row = RK.OVERLOADS[self.scalar].get(name)
+        return row if row is not None else K.kernel_for(name, self.scalar)
 
     def _launch(self, name: str, dim: Sequence[int], args: list[Any]) -> None:
-        if self._recording is not None:
-            cmd = wp.launch(self._k(name), dim=tuple(dim), inputs=args, device=self.device, record_cmd=True)
-            self._recording.append((cmd, args))
-            return
         wp.launch(self._k(name), dim=tuple(dim), inputs=args, device=self.device)
 
     def recorded(self, what: str, n_states: int = 1) -> RecordedCall:
-        """Pre-record ``forward`` or ``inverse`` on fixed buffers for low-latency repeated calls.
+        """Capture ``forward`` or ``inverse`` on fixed buffers for low-latency repeated calls.
 
         Returns a RecordedCall: write the inputs into ``.x, .v, .a`` ([S, n_states, n]; a is tau
         for "forward", qdd / pdot for "inverse"), call ``.run()``, read ``.out`` (qdd, pdot or tau).
-        Each launch is replayed without Python argument packing (about 3 us instead of 17 us)."""
+        The launches are captured once into a Warp graph (on the CPU, Warp's API capture) and
+        replayed without Python argument packing, which costs ~0.3 us per kernel argument per
+        launch otherwise. The weights are read at each run (in-place updates are seen)."""
         if what not in ("forward", "inverse"):
             raise KernelShapeError(f"what must be 'forward' or 'inverse', got {what!r}")
         shape = (self.n_seeds, n_states, self.n_dof)
         x, v, a, out, other = (wp.zeros(shape, dtype=self.scalar, device=self.device) for _ in range(5))
-        self._recording = []
-        try:
+
+        def call() -> None:
             if what == "inverse":
                 self.inverse(x, v, a, out)
-            elif self.kind == "lagrangian":
-                self.deriv(x, v, a, other, out)
             else:
-                self.deriv(x, v, a, other, out)
-            cmds = self._recording
-        finally:
-            self._recording = None
-        return RecordedCall(x, v, a, out, other, cmds)
+                self.deriv(x, v, a, other, out, keep=False)
+
+        call()  # allocates the workspaces outside the capture
+        with wp.ScopedCapture(device=self.device) as capture:
+            call()
+        return RecordedCall(x, v, a, out, other, capture.graph)
 
     def zero_grads(self) -> None:
         for g in self.grads.values():
@@ -205,7 +218,7 @@ class StructuredModel:
             nets = {}
             for net in net_names(sp):
                 rows = [sp.width] * sp.depth + [head_size(sp, net)]
-                layers = [[zb(s, nb, r) if i % 2 == 0 else zb(s, nb, n, r) for r in rows] for i in range(8)]
+                layers = [[zb(s, nb, r) if i % 2 == 0 else zb(s, nb, n, r) for r in rows] for i in range(6)]
                 hs = head_size(sp, net)
                 cache = 2 * n if net != "vnet" else 0  # L_ii and sigmoid rows (see kernels.py)
                 nets[net] = _NetBuffers(
@@ -299,6 +312,45 @@ class StructuredModel:
         sp = self.spec
         return n_states <= self.fuse_dynamics_max_states and sp.depth == 2 and sp.shared_trunk
 
+    def _row_path(self, n_states: int) -> bool:
+        """Whether a Lagrangian evaluation runs on the single-state kernels (row_path_max_states)."""
+        small = n_states <= self.row_path_max_states and self.spec.width % NK.LANES == 0
+        return self.kind == "lagrangian" and small and self._fused(n_states)
+
+    def _row_workspace(self, n_states: int) -> RowWorkspace:
+        key = (n_states, "row")
+        if key not in self._ws:
+            s, b, n, sp = self.n_seeds, n_states, self.n_dof, self.spec
+
+            def z(*shape: int) -> wp.array:
+                return wp.zeros(shape, dtype=self.scalar, device=self.device)
+
+            def zb(*shape: int) -> wp.array:
+                return wp.zeros(shape, dtype=self._vec, device=self.device)
+
+            g, hs = sp.width // NK.LANES, head_size(sp, "trunk")
+            scratch = [z(s, b, sp.n_in), z(s, b, n, sp.n_in), zb(s, b, g), zb(s, b, n, g), zb(s, b, g)]
+            views = [self._lane_view(self.params[f"trunk_w{t}"]) for t in ("1", "h")]
+            self._ws[key] = RowWorkspace(  # type: ignore[assignment]
+                views, [*scratch, zb(s, b, n, g)], z(s, b, hs + 2 * n), z(s, b, n, hs),
+                z(s, b, n, n), z(s, b, n, n), z(s, b, K.VEC_WS_ROWS, n), [z(s, b, n) for _ in range(3)],
+            )  # fmt: skip
+        return self._ws[key]  # type: ignore[return-value]
+
+    def _lane_view(self, w: wp.array) -> wp.array:
+        """A contiguous [S, out, in] weight seen as [S, out, in / LANES] lane vectors (no copy)."""
+        s, rows, cols = w.shape
+        strides = (rows * cols * w.strides[2], cols * w.strides[2], NK.LANES * w.strides[2])
+        shape = (s, rows, cols // NK.LANES)
+        return wp.array(ptr=w.ptr, dtype=self._vec, shape=shape, strides=strides, device=self.device)
+
+    def _row_network_args(self, q: wp.array, rw: RowWorkspace) -> list[Any]:
+        """The leading arguments of the row_lag_* kernels."""
+        p = self.params
+        weights = [p["trunk_w0"], p["trunk_b0"], rw.views[0], p["trunk_b1"], rw.views[1], p["trunk_bh"]]
+        args = [q, self._sincos, self._ones, self._hyper, self.n_dof, self._act, *weights, *rw.scratch]
+        return [*args, rw.head, rw.jhead, self.spec.n_chol]
+
     def _tmp(self, ws: Workspace) -> list[wp.array]:
         """Three [S, B, n] scratch outputs of the workspace (the unused parts of the inverse)."""
         while len(ws.tmp) < 3:
@@ -319,7 +371,7 @@ class StructuredModel:
 
     def _zero_adjoints(self, ws: Workspace) -> None:
         """Zero the accumulated adjoints (features: both networks add; heads: the dynamics
-        adjoints add); the hidden-layer adjoints are overwritten by dense_blk_bwd_input_kernel."""
+        adjoints add); the hidden-layer adjoints are overwritten by dense_act_blk_bwd_input_kernel."""
         ws.adj_x.zero_()
         ws.adj_jx.zero_()
         for buf in ws.nets.values():
@@ -335,22 +387,32 @@ class StructuredModel:
             args = [buf.adj_head, buf.adj_jhead, self._ones, buf.adj_z[-1], buf.adj_jz[-1]]
             self._launch("pack_blk_kernel", (s, nb, rows), args)  # identity head: adj_z = adj_h
             for k in range(self.spec.depth, -1, -1):
-                h, jh, act = self._layer_io(net, ws, k)
-                adj_h, adj_jh = (ws.adj_x, ws.adj_jx) if k == 0 else (buf.adj_h[k - 1], buf.adj_jh[k - 1])
+                h, jh, _ = self._layer_io(net, ws, k)
                 wname, bname = self._layer_params(net, k)
                 w = self.params[wname]
+                rows, n_in = w.shape[1], w.shape[2]
                 adj_z, adj_jz = buf.adj_z[k], buf.adj_jz[k]
-                if k < self.spec.depth:
-                    args = [buf.z[k], buf.jz[k], act, buf.adj_h[k], buf.adj_jh[k], adj_z, adj_jz]
-                    self._launch("act_blk_bwd_kernel", (s, nb, w.shape[1]), args)
                 grads = [self.grads[wname], self.grads[bname]]
-                args = [h, jh, self._ones, adj_z, adj_jz, NK.WGRAD_CHUNK, *grads]
-                groups = (w.shape[2] + NK.ROWS_PER_THREAD - 1) // NK.ROWS_PER_THREAD
-                ogroups = (w.shape[1] + NK.ROWS_PER_THREAD - 1) // NK.ROWS_PER_THREAD
-                chunks = (nb + NK.WGRAD_CHUNK - 1) // NK.WGRAD_CHUNK
-                self._launch("dense_blk_bwd_weights_kernel", (s, chunks, ogroups, groups), args)
-                args = [w, adj_z, adj_jz, int(k == 0), adj_h, adj_jh]  # adj_x: both nets add
-                self._launch("dense_blk_bwd_input_kernel", (s, nb, groups), args)
+                if n_in % NK.STRIP_INPUTS == 0:  # + one input group for the bias
+                    per_block = n_in * (1 + self.n_dof) * wp.types.type_size_in_bytes(self._vec)
+                    c, r = min(max(NK.STRIP_CACHE_BYTES // per_block, 4), 64), NK.STRIP_ROWS
+                    args = [h, jh, self._ones, adj_z, adj_jz, c, *grads]
+                    dim = (s, -(-nb // c), -(-rows // r), n_in // NK.STRIP_INPUTS + 1)
+                    self._launch("dense_blk_bwd_weights_strip_kernel", dim, args)
+                else:
+                    c, g = NK.WGRAD_CHUNK, NK.ROWS_PER_THREAD
+                    args = [h, jh, self._ones, adj_z, adj_jz, c, *grads]
+                    dim = (s, -(-nb // c), -(-rows // g), -(-n_in // g))
+                    self._launch("dense_blk_bwd_weights_kernel", dim, args)
+                if k > 0:  # through the previous layer's activation: its adj_z, adj_jz (overwritten)
+                    args = [w, buf.z[k - 1], buf.jz[k - 1], self._act, adj_z, adj_jz]
+                    args += [buf.adj_z[k - 1], buf.adj_jz[k - 1]]
+                    groups = -(-n_in // NK.STRIP_INPUTS)
+                    self._launch("dense_act_blk_bwd_input_kernel", (s, nb, groups), args)
+                else:  # features: both networks add into adj_x, adj_jx (zeroed by _zero_adjoints)
+                    args = [w, adj_z, adj_jz, 1, ws.adj_x, ws.adj_jx]
+                    groups = -(-n_in // NK.ROWS_PER_THREAD)
+                    self._launch("dense_blk_bwd_input_kernel", (s, nb, groups), args)
         self._launch("features_blk_bwd_kernel", (s, nb), [q, self._sincos, ws.adj_x, ws.adj_jx, adj_q])
 
     def _out(self, arr: wp.array | None, *shape: int) -> wp.array:
@@ -437,6 +499,11 @@ class StructuredModel:
         self.check_state("a", a, b)
         tau_out = self._out(tau_out, self.n_seeds, b, self.n_dof)
         s = self.n_seeds
+        if self._row_path(b):
+            rw = self._row_workspace(b)
+            args = [*self._row_network_args(q, rw), v, a, rw.ld, rw.vec, *rw.tmp, tau_out]
+            self._launch("row_lag_decomposition_kernel", (s, b), args)
+            return tau_out
         if self.kind == "lagrangian" and self._fused(b):
             ws = self.workspace(b)
             args = self._mlp2_args("trunk", q, ws, False)
@@ -453,7 +520,7 @@ class StructuredModel:
             pfree = self._out(None, s, b, self.n_dof)
             args = [lz, ljz, vjz, v_row, self._hyper, v, ws.zeros, ws.vec, qdot, pfree]
             self._launch("ham_forward_kernel", (s, b), args)
-            self._launch("axpy_kernel", (s, b, self.n_dof), [a, pfree, -1.0, tau_out])
+            self._launch("axpy_kernel", K.elementwise_dim(s, b), [a, pfree, -1.0, tau_out])
         return tau_out
 
     def deriv(
@@ -474,6 +541,12 @@ class StructuredModel:
         self.check_state("v", v, b)
         self.check_state("tau", tau, b)
         s = self.n_seeds
+        if self._row_path(b) and not keep:
+            wp.copy(dx_out, v)  # one state per thread (no lane-block buffers for an adjoint)
+            rw = self._row_workspace(b)
+            args = [*self._row_network_args(x, rw), v, tau, rw.ld, rw.ch, rw.vec, dv_out]
+            self._launch("row_lag_forward_kernel", (s, b), args)
+            return
         if self.kind == "lagrangian" and self._fused(b):
             wp.copy(dx_out, v)  # network and dynamics in one launch
             ws = self.workspace(b, slot)
@@ -520,10 +593,10 @@ class StructuredModel:
         adj_dx / adj_dv may be None (zero). reuse=True skips the network pass, taking the one the
         last ``deriv(x, ..., slot=slot)`` left in that workspace (the caller guarantees it is x)."""
         b = self.check_state("x", x)
-        s, n = self.n_seeds, self.n_dof
+        s = self.n_seeds
         if self.kind == "lagrangian":
             if adj_dx is not None:
-                self._launch("accumulate_kernel", (s, b, n), [adj_dx, 1.0, adj_v])
+                self._launch("accumulate_kernel", K.elementwise_dim(s, b), [adj_dx, 1.0, adj_v])
             if adj_dv is None:
                 return
             if dv is None:
@@ -576,7 +649,7 @@ class StructuredModel:
         for name, arr in (("v", v), ("a", a), ("adj_tau", adj_tau), ("adj_q", adj_q), ("adj_v", adj_v)):
             self.check_state(name, arr, b)
         self.check_state("adj_a", adj_a, b)
-        s, n = self.n_seeds, self.n_dof
+        s = self.n_seeds
         ws = self.eval_network(q)
         self._zero_adjoints(ws)
         lz, ljz, _, _, v_row = self._heads(ws)
@@ -586,10 +659,10 @@ class StructuredModel:
             args += [adj_lz, adj_ljz, adj_vjz, adj_v, adj_a]
             self._launch("lag_inverse_bwd_kernel", (s, b), args)
         else:  # tau = pdot - pdot_free: adj_pdot += adj_tau; pdot_free gets -adj_tau
-            self._launch("accumulate_kernel", (s, b, n), [adj_tau, 1.0, adj_a])
+            self._launch("accumulate_kernel", K.elementwise_dim(s, b), [adj_tau, 1.0, adj_a])
             neg = ws.adj_tau
             neg.zero_()
-            self._launch("accumulate_kernel", (s, b, n), [adj_tau, -1.0, neg])
+            self._launch("accumulate_kernel", K.elementwise_dim(s, b), [adj_tau, -1.0, neg])
             junk = ws.adj_q
             junk.zero_()
             args = [
