@@ -174,6 +174,89 @@ def _store_tangent(
 
 
 @wp.func
+def _dense_rows4_n2(
+    s: int,
+    blk: int,
+    o0: int,
+    w_in: wp.array3d(dtype=Any),
+    b_in: wp.array2d(dtype=Any),
+    ones_blk_in: wp.array(dtype=Any),
+    h_blk_in: wp.array3d(dtype=Any),
+    jh_blk_in: wp.array4d(dtype=Any),
+    act_out: int,
+    z_blk_out: wp.array3d(dtype=Any),
+    jz_blk_out: wp.array4d(dtype=Any),
+    h_blk_out: wp.array3d(dtype=Any),
+    jh_blk_out: wp.array4d(dtype=Any),
+):
+    """Output rows o0 .. o0 + 3 of a layer with two tangents (n = 2): the value and both tangent
+    sums in one pass over the inputs, so each loaded weight feeds three FMAs (12 accumulators;
+    measured 1.35x the separate passes on a 64 x 64 layer). Rows past the end are clamped."""
+    rows = w_in.shape[1]
+    o1 = wp.min(o0 + 1, rows - 1)
+    o2 = wp.min(o0 + 2, rows - 1)
+    o3 = wp.min(o0 + 3, rows - 1)
+    one = ones_blk_in[0]
+    z0 = b_in[s, o0] * one
+    z1 = b_in[s, o1] * one
+    z2 = b_in[s, o2] * one
+    z3 = b_in[s, o3] * one
+    a0 = one * w_in.dtype(0.0)
+    a1 = one * w_in.dtype(0.0)
+    a2 = one * w_in.dtype(0.0)
+    a3 = one * w_in.dtype(0.0)
+    c0 = one * w_in.dtype(0.0)
+    c1 = one * w_in.dtype(0.0)
+    c2 = one * w_in.dtype(0.0)
+    c3 = one * w_in.dtype(0.0)
+    for i in range(w_in.shape[2]):
+        hv = h_blk_in[s, blk, i]
+        j0 = jh_blk_in[s, blk, 0, i]
+        j1 = jh_blk_in[s, blk, 1, i]
+        w0 = w_in[s, o0, i]
+        w1 = w_in[s, o1, i]
+        w2 = w_in[s, o2, i]
+        w3 = w_in[s, o3, i]
+        z0 = z0 + w0 * hv
+        z1 = z1 + w1 * hv
+        z2 = z2 + w2 * hv
+        z3 = z3 + w3 * hv
+        a0 = a0 + w0 * j0
+        a1 = a1 + w1 * j0
+        a2 = a2 + w2 * j0
+        a3 = a3 + w3 * j0
+        c0 = c0 + w0 * j1
+        c1 = c1 + w1 * j1
+        c2 = c2 + w2 * j1
+        c3 = c3 + w3 * j1
+    _store_row_n2(o0, z0, a0, c0, act_out, s, blk, rows, z_blk_out, jz_blk_out, h_blk_out, jh_blk_out)
+    _store_row_n2(o0 + 1, z1, a1, c1, act_out, s, blk, rows, z_blk_out, jz_blk_out, h_blk_out, jh_blk_out)
+    _store_row_n2(o0 + 2, z2, a2, c2, act_out, s, blk, rows, z_blk_out, jz_blk_out, h_blk_out, jh_blk_out)
+    _store_row_n2(o0 + 3, z3, a3, c3, act_out, s, blk, rows, z_blk_out, jz_blk_out, h_blk_out, jh_blk_out)
+
+
+@wp.func
+def _store_row_n2(
+    o: int,
+    z: Any,
+    jz0: Any,
+    jz1: Any,
+    act_out: int,
+    s: int,
+    blk: int,
+    rows: int,
+    z_blk_out: wp.array3d(dtype=Any),
+    jz_blk_out: wp.array4d(dtype=Any),
+    h_blk_out: wp.array3d(dtype=Any),
+    jh_blk_out: wp.array4d(dtype=Any),
+):
+    """Store row o (if o < rows) of a two-tangent layer: z, act(z), jz and act'(z) jz."""
+    da = _store_value(o, z, act_out, s, blk, rows, z_blk_out, h_blk_out)
+    _store_tangent(o, da, jz0, 0, s, blk, rows, jz_blk_out, jh_blk_out)
+    _store_tangent(o, da, jz1, 1, s, blk, rows, jz_blk_out, jh_blk_out)
+
+
+@wp.func
 def _dense_group(
     s: int,
     blk: int,
@@ -190,6 +273,37 @@ def _dense_group(
     jh_blk_out: wp.array4d(dtype=Any),
 ):
     """Output rows 8 og .. 8 og + 7 of one dense layer for lane block blk of seed s."""
+    if jh_blk_in.shape[2] == 2:
+        for half in range(2):
+            if og * 8 + half * 4 < w_in.shape[1]:
+                _dense_rows4_n2(
+                    s, blk, og * 8 + half * 4, w_in, b_in, ones_blk_in, h_blk_in, jh_blk_in, act_out,
+                    z_blk_out, jz_blk_out, h_blk_out, jh_blk_out,
+                )  # fmt: skip
+    else:
+        _dense_group_any(
+            s, blk, og, w_in, b_in, ones_blk_in, h_blk_in, jh_blk_in, act_out, z_blk_out, jz_blk_out,
+            h_blk_out, jh_blk_out,
+        )  # fmt: skip
+
+
+@wp.func
+def _dense_group_any(
+    s: int,
+    blk: int,
+    og: int,
+    w_in: wp.array3d(dtype=Any),
+    b_in: wp.array2d(dtype=Any),
+    ones_blk_in: wp.array(dtype=Any),
+    h_blk_in: wp.array3d(dtype=Any),
+    jh_blk_in: wp.array4d(dtype=Any),
+    act_out: int,
+    z_blk_out: wp.array3d(dtype=Any),
+    jz_blk_out: wp.array4d(dtype=Any),
+    h_blk_out: wp.array3d(dtype=Any),
+    jh_blk_out: wp.array4d(dtype=Any),
+):
+    """_dense_group for any number of tangents: the value pass, then one pass per tangent."""
     rows = w_in.shape[1]
     n_in = w_in.shape[2]
     n = jh_blk_in.shape[2]

@@ -212,9 +212,7 @@ class _SubStep:
         wp.copy(self.v, v0)
         self.graph = None
         if stepper.m.device.is_cpu:
-            self._step()  # allocates the model's workspaces outside the capture
-            wp.copy(self.x, x0)
-            wp.copy(self.v, v0)
+            stepper.m.reserve(x0.shape[1])
             with wp.ScopedCapture(device=stepper.m.device) as capture:
                 self._step()
             self.graph = capture.graph
@@ -331,7 +329,7 @@ class _AdjointStep:
         self.tmp_x, self.tmp_v = z(), z()
         self.graph = None
         if stepper.m.device.is_cpu:
-            self._step()  # zero adjoints: allocates the workspaces, adds exactly 0 to the grads
+            stepper.m.reserve(self.x.shape[1], slots=4)
             with wp.ScopedCapture(device=stepper.m.device) as capture:
                 self._step()
             self.graph = capture.graph

@@ -241,6 +241,14 @@ class StructuredModel:
             )
         return self._ws[(n_states, slot)]
 
+    def reserve(self, n_states: int, slots: int = 1) -> None:
+        """Allocate now the workspaces that ``deriv`` / ``deriv_vjp`` use for B = n_states in slots
+        0 .. slots - 1 (e.g. before a graph capture, which must not allocate)."""
+        for slot in range(slots):
+            self.workspace(n_states, slot)
+        if self._row_path(n_states):
+            self._row_workspace(n_states)
+
     def check_state(self, name: str, arr: Any, n_states: int | None = None) -> int:
         """Validate a state array [S, B, n]; returns B."""
         if not isinstance(arr, wp.array) or arr.ndim != 3:
