@@ -42,6 +42,7 @@ from warp_kernels.hamiltonian_kernels import (
 )
 from warp_kernels.network_bwd_kernels import (
     dense_act_blk_bwd_input_kernel,
+    dense_act_blk_bwd_input_n2_kernel,
     dense_blk_bwd_input_kernel,
     dense_blk_bwd_weights_kernel,
     dense_blk_bwd_weights_strip_kernel,
@@ -629,6 +630,7 @@ ALL_KERNELS = (
     features_blk_bwd_kernel,
     dense_blk_fwd_kernel,
     dense_act_blk_bwd_input_kernel,
+    dense_act_blk_bwd_input_n2_kernel,
     dense_blk_bwd_input_kernel,
     dense_blk_bwd_weights_kernel,
     dense_blk_bwd_weights_strip_kernel,

@@ -184,6 +184,81 @@ def dense_act_blk_bwd_input_kernel(
     _act_adj_value(s, blk, i0 + 7, d7, dd7, u7, t7, adj_z_blk_out)
 
 
+@wp.func
+def _act_adj_n2(
+    s: int, blk: int, i: int, act: int, u: Any, v0: Any, v1: Any,
+    z_blk_in: wp.array3d(dtype=Any), jz_blk_in: wp.array4d(dtype=Any),
+    adj_z_blk_out: wp.array3d(dtype=Any), adj_jz_blk_out: wp.array4d(dtype=Any),
+):  # fmt: skip
+    """Input i (skipped past n_in) of a two-tangent layer: adj_jz_k = act'(z) v_k and
+    adj_z = act'(z) u + act''(z) (v_0 jz_0 + v_1 jz_1)."""
+    if i < z_blk_in.shape[2]:
+        d, dd = _slope_curv_vec(z_blk_in[s, blk, i], act)
+        t = wp.cw_mul(v0, jz_blk_in[s, blk, 0, i]) + wp.cw_mul(v1, jz_blk_in[s, blk, 1, i])
+        adj_jz_blk_out[s, blk, 0, i] = wp.cw_mul(d, v0)
+        adj_jz_blk_out[s, blk, 1, i] = wp.cw_mul(d, v1)
+        adj_z_blk_out[s, blk, i] = wp.cw_mul(d, u) + wp.cw_mul(dd, t)
+
+
+@wp.kernel
+def dense_act_blk_bwd_input_n2_kernel(
+    w_in: wp.array3d(dtype=Any),
+    z_blk_in: wp.array3d(dtype=Any),
+    jz_blk_in: wp.array4d(dtype=Any),
+    act_in: int,
+    adj_z_blk_in: wp.array3d(dtype=Any),
+    adj_jz_blk_in: wp.array4d(dtype=Any),
+    adj_z_blk_out: wp.array3d(dtype=Any),
+    adj_jz_blk_out: wp.array4d(dtype=Any),
+):
+    """dense_act_blk_bwd_input_kernel for two tangents (n = 2): u = W^T adj_z and both
+    v_k = W^T adj_jz_k in one pass over the outputs, so each loaded weight feeds three FMAs (12
+    accumulators); four inputs per thread (s, block, input group), clamped."""
+    s, blk, ig = wp.tid()
+    m = w_in.shape[2] - 1
+    i0 = ig * 4
+    i1 = wp.min(i0 + 1, m)
+    i2 = wp.min(i0 + 2, m)
+    i3 = wp.min(i0 + 3, m)
+    zero = adj_z_blk_in[s, blk, 0] * w_in.dtype(0.0)
+    u0 = zero * w_in.dtype(1.0)
+    u1 = zero * w_in.dtype(1.0)
+    u2 = zero * w_in.dtype(1.0)
+    u3 = zero * w_in.dtype(1.0)
+    a0 = zero * w_in.dtype(1.0)
+    a1 = zero * w_in.dtype(1.0)
+    a2 = zero * w_in.dtype(1.0)
+    a3 = zero * w_in.dtype(1.0)
+    c0 = zero * w_in.dtype(1.0)
+    c1 = zero * w_in.dtype(1.0)
+    c2 = zero * w_in.dtype(1.0)
+    c3 = zero * w_in.dtype(1.0)
+    for o in range(w_in.shape[1]):
+        g = adj_z_blk_in[s, blk, o]
+        t0 = adj_jz_blk_in[s, blk, 0, o]
+        t1 = adj_jz_blk_in[s, blk, 1, o]
+        w0 = w_in[s, o, i0]
+        w1 = w_in[s, o, i1]
+        w2 = w_in[s, o, i2]
+        w3 = w_in[s, o, i3]
+        u0 = u0 + w0 * g
+        u1 = u1 + w1 * g
+        u2 = u2 + w2 * g
+        u3 = u3 + w3 * g
+        a0 = a0 + w0 * t0
+        a1 = a1 + w1 * t0
+        a2 = a2 + w2 * t0
+        a3 = a3 + w3 * t0
+        c0 = c0 + w0 * t1
+        c1 = c1 + w1 * t1
+        c2 = c2 + w2 * t1
+        c3 = c3 + w3 * t1
+    _act_adj_n2(s, blk, i0, act_in, u0, a0, c0, z_blk_in, jz_blk_in, adj_z_blk_out, adj_jz_blk_out)
+    _act_adj_n2(s, blk, i0 + 1, act_in, u1, a1, c1, z_blk_in, jz_blk_in, adj_z_blk_out, adj_jz_blk_out)
+    _act_adj_n2(s, blk, i0 + 2, act_in, u2, a2, c2, z_blk_in, jz_blk_in, adj_z_blk_out, adj_jz_blk_out)
+    _act_adj_n2(s, blk, i0 + 3, act_in, u3, a3, c3, z_blk_in, jz_blk_in, adj_z_blk_out, adj_jz_blk_out)
+
+
 @wp.kernel
 def dense_blk_bwd_input_kernel(
     w_in: wp.array3d(dtype=Any),

@@ -415,8 +415,11 @@ class StructuredModel:
                 if k > 0:  # through the previous layer's activation: its adj_z, adj_jz (overwritten)
                     args = [w, buf.z[k - 1], buf.jz[k - 1], self._act, adj_z, adj_jz]
                     args += [buf.adj_z[k - 1], buf.adj_jz[k - 1]]
-                    groups = -(-n_in // NK.STRIP_INPUTS)
-                    self._launch("dense_act_blk_bwd_input_kernel", (s, nb, groups), args)
+                    if self.n_dof == 2:  # values and both tangents in one pass, 4 inputs per thread
+                        self._launch("dense_act_blk_bwd_input_n2_kernel", (s, nb, -(-n_in // 4)), args)
+                    else:
+                        groups = -(-n_in // NK.STRIP_INPUTS)
+                        self._launch("dense_act_blk_bwd_input_kernel", (s, nb, groups), args)
                 else:  # features: both networks add into adj_x, adj_jx (zeroed by _zero_adjoints)
                     args = [w, adj_z, adj_jz, 1, ws.adj_x, ws.adj_jx]
                     groups = -(-n_in // NK.ROWS_PER_THREAD)
