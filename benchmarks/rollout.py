@@ -169,11 +169,13 @@ class WarpImpl(Impl):
     def rollout(self, q0, qd0, tau):
         import threading
 
-        from warp_kernels.rollout import rollout
+        from warp_kernels.rollout import prepare_rollout, rollout
 
         wp = self.wp
         parts = np.array_split(np.arange(q0.shape[1]), min(self.cores, q0.shape[1]))
         out: list[Any] = [None] * len(parts)
+        for model, idx in zip(self.models, parts, strict=False):
+            prepare_rollout(model, len(idx), DT)  # graphs are captured from the main thread
 
         def work(i: int) -> None:
             idx = parts[i]

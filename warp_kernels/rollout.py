@@ -17,6 +17,7 @@ reverse: reverse mode over the forward-mode Jacobians of the network, i.e. exact
 
 from __future__ import annotations
 
+import threading
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -24,7 +25,7 @@ import warp as wp
 
 from warp_kernels import kernels as K
 from warp_kernels.errors import KernelShapeError
-from warp_kernels.structured import StructuredModel, check_array
+from warp_kernels.structured import StructuredModel, capture_graph, check_array
 
 METHODS = ("rk4", "euler", "symplectic_euler")
 
@@ -183,11 +184,22 @@ def rollout(
     b = _check(model, x0, v0, tau, substeps, method)
     t_steps = tau.shape[2]
     xs, vs = _trajectory(model, x0, v0, t_steps)
-    stepper = _Stepper(model, b, method)
-    sub = _SubStep(stepper, x0, v0, dt / substeps)
+    sub = _SubStep.cached(model, b, method, dt / substeps)
+    sub.load(x0, v0)
     for t in range(t_steps):
         _advance(sub, xs, vs, t, tau[:, :, t], substeps)
     return xs, vs
+
+
+def prepare_rollout(
+    model: StructuredModel, n_states: int, dt: float, substeps: int = 1, method: str = "rk4"
+) -> None:
+    """Build (on the CPU: capture) the integrator step that ``rollout`` of B = n_states states uses,
+    now. Graphs are captured from the main thread only (Warp's CPU capture is process-wide): call
+    this there before rolling out from worker threads (one model per thread)."""
+    if method not in METHODS:
+        raise KernelShapeError(f"method must be one of {METHODS}, got {method!r}")
+    _SubStep.cached(model, n_states, method, dt / substeps)
 
 
 def _trajectory(model: StructuredModel, x0: wp.array, v0: wp.array, steps: int) -> tuple[wp.array, wp.array]:
@@ -200,22 +212,36 @@ def _trajectory(model: StructuredModel, x0: wp.array, v0: wp.array, steps: int) 
     return xs, vs
 
 
+def _may_capture(model: StructuredModel) -> bool:
+    """Capture graphs on the CPU, from the main thread only: Warp's CPU capture is process-wide,
+    so Warp work that another thread issued during a capture would be recorded, not run."""
+    return model.device.is_cpu and threading.current_thread() is threading.main_thread()
+
+
 class _SubStep:
     """A forward-only sub-step of h seconds in place on the state (x, v) with torque u, all fixed
     [S, B, n] buffers. On the CPU its launches are captured once into a Warp graph: a replay skips
-    Warp's Python argument packing (~0.3 us per kernel argument per launch, ~150 us per RK4 step)."""
+    Warp's Python argument packing (~0.3 us per kernel argument per launch, ~150 us per RK4 step).
+    One per (model, B, method, h), kept in ``model.graph_cache`` (so a model is not thread-safe)."""
 
-    def __init__(self, stepper: _Stepper, x0: wp.array, v0: wp.array, h: float) -> None:
+    def __init__(self, stepper: _Stepper, h: float) -> None:
         self.stepper, self.h = stepper, h
         self.x, self.v, self.u = stepper.z(), stepper.z(), stepper.z()
-        wp.copy(self.x, x0)
-        wp.copy(self.v, v0)
         self.graph = None
-        if stepper.m.device.is_cpu:
-            stepper.m.reserve(x0.shape[1])
-            with wp.ScopedCapture(device=stepper.m.device) as capture:
-                self._step()
-            self.graph = capture.graph
+        if _may_capture(stepper.m):
+            stepper.m.reserve(self.x.shape[1])
+            self.graph = capture_graph(stepper.m.device, self._step)
+
+    @classmethod
+    def cached(cls, model: StructuredModel, b: int, method: str, h: float) -> _SubStep:
+        key = ("step", b, method, h)
+        if key not in model.graph_cache:
+            model.graph_cache[key] = cls(_Stepper(model, b, method), h)
+        return model.graph_cache[key]
+
+    def load(self, x: wp.array, v: wp.array) -> None:
+        wp.copy(self.x, x)
+        wp.copy(self.v, v)
 
     def _step(self) -> None:
         self.stepper.step(self.x, self.v, self.u, self.h, self.x, self.v, keep=False)
@@ -266,7 +292,8 @@ def rollout_closed_loop(
     us = wp.zeros((s, b, steps, n), dtype=model.scalar, device=model.device)
     _check(model, x0, v0, us, substeps, method)
     xs, vs = _trajectory(model, x0, v0, steps)
-    sub = _SubStep(_Stepper(model, b, method), x0, v0, dt / substeps)
+    sub = _SubStep.cached(model, b, method, dt / substeps)
+    sub.load(x0, v0)
     x, v, u = sub.stepper.z(), sub.stepper.z(), sub.stepper.z()  # what the controller sees and writes
     for t in range(steps):
         wp.copy(x, xs[:, :, t])
@@ -299,7 +326,10 @@ def rollout_vjp(
     s, t_steps, n = model.n_seeds, tau.shape[2], model.n_dof
     for name, arr in (("xs", xs), ("vs", vs), ("adj_xs", adj_xs), ("adj_vs", adj_vs)):
         check_array(name, arr, (s, b, t_steps + 1, n), model.scalar)
-    adj = _AdjointStep(_Stepper(model, b, method), dt / substeps, substeps)
+    key = ("adjoint", b, method, dt / substeps, substeps)
+    if key not in model.graph_cache:
+        model.graph_cache[key] = _AdjointStep(_Stepper(model, b, method), dt / substeps, substeps)
+    adj = model.graph_cache[key]
     adj_tau = wp.zeros((s, b, t_steps, n), dtype=model.scalar, device=model.device)
     wp.copy(adj.adj_x, adj_xs[:, :, t_steps])
     wp.copy(adj.adj_v, adj_vs[:, :, t_steps])
@@ -311,14 +341,15 @@ def rollout_vjp(
         wp.copy(adj_tau[:, :, t], adj.adj_u)
         adj.stepper._acc(adj_xs[:, :, t], 1.0, adj.adj_x)
         adj.stepper._acc(adj_vs[:, :, t], 1.0, adj.adj_v)
-    return adj.adj_x, adj.adj_v, adj_tau
+    return wp.clone(adj.adj_x), wp.clone(adj.adj_v), adj_tau
 
 
 class _AdjointStep:
     """The adjoint of one trajectory step on fixed [S, B, n] buffers: from the step's start state
     (x, v) and torque u it recomputes the sub-steps' stages (checkpointing at step boundaries) and
     back-propagates (adj_x, adj_v) from the step's end to its start, in place; adj_u = the torque
-    adjoint; the weight gradients accumulate. Captured into a Warp graph on the CPU (see _SubStep)."""
+    adjoint; the weight gradients accumulate. Captured into a Warp graph on the CPU and kept in
+    ``model.graph_cache`` (see _SubStep)."""
 
     def __init__(self, stepper: _Stepper, h: float, substeps: int) -> None:
         self.stepper, self.h, self.substeps = stepper, h, substeps
@@ -328,11 +359,9 @@ class _AdjointStep:
         self.sub_x, self.sub_v = [z() for _ in range(substeps)], [z() for _ in range(substeps)]
         self.tmp_x, self.tmp_v = z(), z()
         self.graph = None
-        if stepper.m.device.is_cpu:
+        if _may_capture(stepper.m):
             stepper.m.reserve(self.x.shape[1], slots=4)
-            with wp.ScopedCapture(device=stepper.m.device) as capture:
-                self._step()
-            self.graph = capture.graph
+            self.graph = capture_graph(stepper.m.device, self._step)
 
     def _step(self) -> None:
         st, h, u, sx, sv = self.stepper, self.h, self.u, self.sub_x, self.sub_v

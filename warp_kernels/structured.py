@@ -10,7 +10,8 @@ the given point and run the hand-written adjoint kernels (no ``wp.Tape``).
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+import threading
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -26,6 +27,17 @@ from warp_kernels.spec import MLPSpec, head_size, net_names, param_shapes
 KINDS = ("lagrangian", "hamiltonian")
 _ACT_CODE = {"softplus": NK.ACT_SOFTPLUS, "tanh": NK.ACT_TANH}
 _SCALARS = {np.dtype(np.float32): wp.float32, np.dtype(np.float64): wp.float64}
+
+
+_CAPTURE_LOCK = threading.Lock()  # Warp's CPU graph capture is process-wide: one at a time
+
+
+def capture_graph(device: Any, fn: Callable[[], None]) -> Any:
+    """The Warp graph of the launches and copies ``fn`` issues on ``device`` (recorded, not run;
+    replay with ``wp.capture_launch``). Thread-safe: concurrent captures wait for each other."""
+    with _CAPTURE_LOCK, wp.ScopedCapture(device=device) as capture:
+        fn()
+    return capture.graph
 
 
 def check_array(name: str, arr: Any, shape: tuple[int, ...], scalar: Any) -> None:
@@ -165,6 +177,9 @@ class StructuredModel:
         ones = np.ones((1, NK.LANES), dtype=np.float32 if self.scalar == wp.float32 else np.float64)
         self._ones = wp.array(ones, dtype=self._vec, device=self.device)
         self._ws: dict[tuple[int, int], Workspace] = {}
+        # Integrator steps of warp_kernels.rollout per (kind of step, B, method, h, ...): fixed
+        # buffers and, on the CPU, their captured Warp graphs (so a model is not thread-safe).
+        self.graph_cache: dict[tuple[Any, ...], Any] = {}
 
     # ------------------------------------------------------------------ plumbing
     def _k(self, name: str) -> wp.Kernel:
@@ -194,9 +209,7 @@ class StructuredModel:
                 self.deriv(x, v, a, other, out, keep=False)
 
         call()  # allocates the workspaces outside the capture
-        with wp.ScopedCapture(device=self.device) as capture:
-            call()
-        return RecordedCall(x, v, a, out, other, capture.graph)
+        return RecordedCall(x, v, a, out, other, capture_graph(self.device, call))
 
     def zero_grads(self) -> None:
         for g in self.grads.values():
