@@ -266,6 +266,50 @@ def test_rollout_and_its_gradient_match_torch(kind: str, method: str, substeps: 
     _assert_grads([_T(a) for a in got] + [_T(wm.grads[k]) for k in names], want)
 
 
+def test_repeated_rollouts_on_one_model_are_independent() -> None:
+    """The cached, graph-captured integrator steps carry nothing from one call to the next, and
+    returned adjoints are not overwritten by a later call."""
+    _, wm = _pair(_spec(2, "softplus"), "lagrangian")
+    fresh = lambda: _pair(_spec(2, "softplus"), "lagrangian")[1]  # noqa: E731
+    a, b = _traj_inputs(2, 3, 6, 2, seed=1), _traj_inputs(2, 3, 6, 2, seed=2)
+    for x0, v0, tau in (a, b, a):
+        xs, vs = rollout(wm, _W(x0), _W(v0), _W(tau), 0.01)
+        xf, vf = rollout(fresh(), _W(x0), _W(v0), _W(tau), 0.01)
+        assert torch.equal(_T(xs), _T(xf)) and torch.equal(_T(vs), _T(vf))
+    adj = [_W(torch.ones(2, 3, 7, 2, dtype=torch.float64)) for _ in range(2)]
+    first = rollout_vjp(wm, _W(a[2]), 0.01, *rollout(wm, *(_W(t) for t in a), 0.01), *adj)
+    kept = [_T(g) for g in first]
+    rollout_vjp(wm, _W(b[2]), 0.01, *rollout(wm, *(_W(t) for t in b), 0.01), *adj)
+    assert all(torch.equal(_T(g), k) for g, k in zip(first, kept, strict=True))
+
+
+def test_rollouts_from_worker_threads_equal_the_main_thread() -> None:
+    """One model per thread, steps prepared (captured) from the main thread or not at all: the
+    threads' concurrent rollouts equal the main thread's."""
+    import threading
+
+    from warp_kernels.rollout import prepare_rollout
+
+    inputs = [_traj_inputs(2, 3, 8, 2, seed=k) for k in range(2)]
+    models = [_pair(_spec(2, "softplus"), "lagrangian")[1] for _ in range(4)]
+    prepare_rollout(models[0], 3, 0.01)  # captured; the others build their steps uncaptured in a worker
+    want = [
+        _T(rollout(_pair(_spec(2, "softplus"), "lagrangian")[1], *(_W(t) for t in x), 0.01)[0])
+        for x in inputs
+    ]
+    got: dict[int, torch.Tensor] = {}
+
+    def work(i: int) -> None:
+        got[i] = _T(rollout(models[i], *(_W(t) for t in inputs[i % 2]), 0.01)[0])
+
+    threads = [threading.Thread(target=work, args=(i,)) for i in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert all(torch.equal(got[i], want[i % 2]) for i in range(4))
+
+
 @pytest.mark.parametrize("kind", ["lagrangian", "hamiltonian"])
 def test_rollout_gradient_matches_central_differences(kind: str) -> None:
     """d loss / d (every weight tensor, x0, v0) through 10 RK4 steps vs central differences (f64)."""
