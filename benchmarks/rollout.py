@@ -199,7 +199,7 @@ class WarpImpl(Impl):
 
         wp = self.wp
         self.model.zero_grads()
-        xs, vs = rollout(self.model, wp.array(q0), wp.array(qd0), wp.array(tau), DT)
+        xs, vs = rollout(self.model, wp.array(q0), wp.array(qd0), wp.array(tau), DT, tape=True)
         adj = 2.0 * (xs.numpy() - target) / target.size
         rollout_vjp(
             self.model, wp.array(tau), DT, xs, vs, wp.array(adj.astype(np.float32)), wp.zeros_like(vs)

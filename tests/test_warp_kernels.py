@@ -264,6 +264,11 @@ def test_rollout_and_its_gradient_match_torch(kind: str, method: str, substeps: 
     want = _autograd((xr * ax).sum() + (vr * av).sum(), [x0, v0, tau] + [ref.params[k] for k in names])
     got = rollout_vjp(wm, _W(tau), 0.01, xs, vs, _W(ax), _W(av), substeps, method)
     _assert_grads([_T(a) for a in got] + [_T(wm.grads[k]) for k in names], want)
+    wm.zero_grads()  # the taped rollout (network passes kept, no recomputation) gives the same
+    xt, vt = rollout(wm, _W(x0), _W(v0), _W(tau), 0.01, substeps, method, tape=True)
+    assert torch.equal(_T(xt), _T(xs)) and torch.equal(_T(vt), _T(vs))
+    got = rollout_vjp(wm, _W(tau), 0.01, xt, vt, _W(ax), _W(av), substeps, method)
+    _assert_grads([_T(a) for a in got] + [_T(wm.grads[k]) for k in names], want)
 
 
 def test_repeated_rollouts_on_one_model_are_independent() -> None:

@@ -571,6 +571,15 @@ def axpy_kernel(
 
 
 @wp.kernel
+def copy_kernel(x_in: wp.array3d(dtype=Any), y_out: wp.array3d(dtype=Any)):
+    """y = x element-wise over [S, B, n] (views allowed; a strided copy a graph capture can hold)."""
+    s, c = wp.tid()
+    for b in range(c * EW_STATES, wp.min(c * EW_STATES + EW_STATES, x_in.shape[1])):
+        for j in range(x_in.shape[2]):
+            y_out[s, b, j] = x_in[s, b, j]
+
+
+@wp.kernel
 def accumulate_kernel(x_in: wp.array3d(dtype=Any), h: Any, y_inout: wp.array3d(dtype=Any)):
     """y += h x, element-wise (the adjoint of axpy); y_inout is read and written."""
     s, c = wp.tid()
@@ -625,6 +634,61 @@ def rk4_combine_pair_kernel(
             v_out[s, b, j] = v_in[s, b, j] + w * kv
 
 
+@wp.kernel
+def rk4_stage_adjoints_kernel(
+    adj_x_in: wp.array3d(dtype=Any),
+    adj_v_in: wp.array3d(dtype=Any),
+    h: Any,
+    adj_kx1_out: wp.array3d(dtype=Any),
+    adj_kx2_out: wp.array3d(dtype=Any),
+    adj_kx3_out: wp.array3d(dtype=Any),
+    adj_kx4_out: wp.array3d(dtype=Any),
+    adj_kv1_out: wp.array3d(dtype=Any),
+    adj_kv2_out: wp.array3d(dtype=Any),
+    adj_kv3_out: wp.array3d(dtype=Any),
+    adj_kv4_out: wp.array3d(dtype=Any),
+):
+    """Adjoints of the four RK4 stage derivatives from the step output's: adj_k_i = w_i h adj_y,
+    w = (1, 2, 2, 1) / 6 (overwrites)."""
+    s, c = wp.tid()
+    a = h / adj_x_in.dtype(6.0)
+    for b in range(c * EW_STATES, wp.min(c * EW_STATES + EW_STATES, adj_x_in.shape[1])):
+        for j in range(adj_x_in.shape[2]):
+            gx = a * adj_x_in[s, b, j]
+            gv = a * adj_v_in[s, b, j]
+            adj_kx1_out[s, b, j] = gx
+            adj_kx2_out[s, b, j] = gx + gx
+            adj_kx3_out[s, b, j] = gx + gx
+            adj_kx4_out[s, b, j] = gx
+            adj_kv1_out[s, b, j] = gv
+            adj_kv2_out[s, b, j] = gv + gv
+            adj_kv3_out[s, b, j] = gv + gv
+            adj_kv4_out[s, b, j] = gv
+
+
+@wp.kernel
+def rk4_stage_back_kernel(
+    adj_sx_in: wp.array3d(dtype=Any),
+    adj_sv_in: wp.array3d(dtype=Any),
+    c: Any,
+    adj_x_inout: wp.array3d(dtype=Any),
+    adj_v_inout: wp.array3d(dtype=Any),
+    adj_kx_inout: wp.array3d(dtype=Any),
+    adj_kv_inout: wp.array3d(dtype=Any),
+):
+    """Adjoint of the RK4 stage state y_i = y + c k_{i-1} for its adjoint adj_s: adj_y += adj_s,
+    adj_k_{i-1} += c adj_s (positions and velocities)."""
+    s, t = wp.tid()
+    for b in range(t * EW_STATES, wp.min(t * EW_STATES + EW_STATES, adj_sx_in.shape[1])):
+        for j in range(adj_sx_in.shape[2]):
+            gx = adj_sx_in[s, b, j]
+            gv = adj_sv_in[s, b, j]
+            adj_x_inout[s, b, j] = adj_x_inout[s, b, j] + gx
+            adj_v_inout[s, b, j] = adj_v_inout[s, b, j] + gv
+            adj_kx_inout[s, b, j] = adj_kx_inout[s, b, j] + c * gx
+            adj_kv_inout[s, b, j] = adj_kv_inout[s, b, j] + c * gv
+
+
 ALL_KERNELS = (
     features_blk_fwd_kernel,
     features_blk_bwd_kernel,
@@ -650,8 +714,11 @@ ALL_KERNELS = (
     pd_energy_bwd_kernel,
     axpy_kernel,
     accumulate_kernel,
+    copy_kernel,
     axpy_pair_kernel,
     rk4_combine_pair_kernel,
+    rk4_stage_adjoints_kernel,
+    rk4_stage_back_kernel,
 )
 
 

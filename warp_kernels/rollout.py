@@ -28,6 +28,7 @@ from warp_kernels.errors import KernelShapeError
 from warp_kernels.structured import StructuredModel, capture_graph, check_array
 
 METHODS = ("rk4", "euler", "symplectic_euler")
+TAPE_MAX_BYTES = 2 << 30  # largest network-pass tape rollout(tape=True) keeps (bytes)
 
 
 @dataclass
@@ -56,10 +57,13 @@ def _check(
 
 
 class _Stepper:
-    """Scratch states for one (sub)step of a method; forward and adjoint of a single sub-step."""
+    """Scratch states for one (sub)step of a method; forward and adjoint of a single sub-step.
 
-    def __init__(self, model: StructuredModel, b: int, method: str) -> None:
-        self.m, self.method = model, method
+    Stage i's network pass is kept in the model's workspace slot ``slot0 + i`` (a tape of several
+    steps gives each its own slots)."""
+
+    def __init__(self, model: StructuredModel, b: int, method: str, slot0: int = 0) -> None:
+        self.m, self.method, self.slot0 = model, method, slot0
         s, n = model.n_seeds, model.n_dof
 
         def z() -> wp.array:
@@ -98,7 +102,7 @@ class _Stepper:
         keep=False (a forward-only rollout) runs every stage's network in workspace slot 0, which
         keeps the working set in cache; ``step_vjp`` then needs a fresh ``step`` first."""
         m, st = self.m, self.stages
-        sl = (0, 1, 2, 3) if keep else (0, 0, 0, 0)
+        sl = tuple(self.slot0 + i for i in range(4)) if keep else (0, 0, 0, 0)
         if self.method == "rk4":
             wp.copy(st[0].x, x)
             wp.copy(st[0].v, v)
@@ -111,12 +115,12 @@ class _Stepper:
         elif self.method == "euler":
             wp.copy(st[0].x, x)
             wp.copy(st[0].v, v)
-            m.deriv(x, v, u, st[0].kx, st[0].kv, keep=keep)
+            m.deriv(x, v, u, st[0].kx, st[0].kv, slot=sl[0], keep=keep)
             self._axpy_pair(x, st[0].kx, v, st[0].kv, h, x_out, v_out)
         else:  # symplectic Euler: v first, then x with the new v
             wp.copy(st[0].x, x)
             wp.copy(st[0].v, v)
-            m.deriv(x, v, u, st[0].kx, st[0].kv, keep=keep)
+            m.deriv(x, v, u, st[0].kx, st[0].kv, slot=sl[0], keep=keep)
             self._axpy(v, st[0].kv, h, st[1].v)
             wp.copy(st[1].x, x)
             m.deriv(x, st[1].v, u, st[1].kx, st[1].kv, slot=sl[1], keep=keep)
@@ -126,14 +130,11 @@ class _Stepper:
     def step_vjp(self, u: wp.array, h: float, adj_x: wp.array, adj_v: wp.array, adj_u: wp.array) -> None:
         """Adjoint of the last ``step``: (adj_x, adj_v) hold the adjoint of its output on entry and
         of its input on exit (updated in place); adj_u += the torque adjoint; grads accumulate.
-        Stage i's network pass is reused from workspace slot i (left there by ``step``)."""
-        m, st = self.m, self.stages
+        Stage i's network pass is reused from workspace slot slot0 + i (left there by ``step``)."""
+        m, st, o = self.m, self.stages, self.slot0
         if self.method == "rk4":
-            for i, c in enumerate((h / 6.0, h / 3.0, h / 3.0, h / 6.0)):
-                self.adj_kx[i].zero_()
-                self.adj_kv[i].zero_()
-                self._acc(adj_x, c, self.adj_kx[i])
-                self._acc(adj_v, c, self.adj_kv[i])
+            args = [adj_x, adj_v, h, *self.adj_kx, *self.adj_kv]
+            wp.launch(m._k("rk4_stage_adjoints_kernel"), dim=self.dim, inputs=args, device=m.device)
             for i in (3, 2, 1, 0):
                 if i == 0:
                     sx, sv = adj_x, adj_v  # stage 0 is the input itself
@@ -142,21 +143,19 @@ class _Stepper:
                     sx.zero_()
                     sv.zero_()
                 m.deriv_vjp(
-                    st[i].x, st[i].v, u, st[i].kv, self.adj_kx[i], self.adj_kv[i], sx, sv, adj_u, i, True
+                    st[i].x, st[i].v, u, st[i].kv, self.adj_kx[i], self.adj_kv[i], sx, sv, adj_u, o + i, True
                 )
                 if i > 0:
                     c = h if i == 3 else 0.5 * h
-                    self._acc(sx, 1.0, adj_x)
-                    self._acc(sv, 1.0, adj_v)
-                    self._acc(sx, c, self.adj_kx[i - 1])
-                    self._acc(sv, c, self.adj_kv[i - 1])
+                    args = [sx, sv, c, adj_x, adj_v, self.adj_kx[i - 1], self.adj_kv[i - 1]]
+                    wp.launch(m._k("rk4_stage_back_kernel"), dim=self.dim, inputs=args, device=m.device)
         elif self.method == "euler":
             self.adj_kx[0].zero_()
             self.adj_kv[0].zero_()
             self._acc(adj_x, h, self.adj_kx[0])
             self._acc(adj_v, h, self.adj_kv[0])
             m.deriv_vjp(
-                st[0].x, st[0].v, u, st[0].kv, self.adj_kx[0], self.adj_kv[0], adj_x, adj_v, adj_u, 0, True
+                st[0].x, st[0].v, u, st[0].kv, self.adj_kx[0], self.adj_kv[0], adj_x, adj_v, adj_u, o, True
             )
         else:
             # x' = x + h fx(x, v1), v1 = v + h fv(x, v): adjoint of v1 first.
@@ -164,11 +163,12 @@ class _Stepper:
             wp.copy(adj_v1, adj_v)
             self.adj_kx[1].zero_()
             self._acc(adj_x, h, self.adj_kx[1])
-            m.deriv_vjp(st[1].x, st[1].v, u, st[1].kv, self.adj_kx[1], None, adj_x, adj_v1, adj_u, 1, True)
+            args = [st[1].x, st[1].v, u, st[1].kv, self.adj_kx[1], None, adj_x, adj_v1, adj_u, o + 1]
+            m.deriv_vjp(*args, True)
             self.adj_kv[0].zero_()
             self._acc(adj_v1, h, self.adj_kv[0])
             wp.copy(adj_v, adj_v1)
-            m.deriv_vjp(st[0].x, st[0].v, u, st[0].kv, None, self.adj_kv[0], adj_x, adj_v, adj_u, 0, True)
+            m.deriv_vjp(st[0].x, st[0].v, u, st[0].kv, None, self.adj_kv[0], adj_x, adj_v, adj_u, o, True)
 
 
 def rollout(
@@ -179,10 +179,19 @@ def rollout(
     dt: float,
     substeps: int = 1,
     method: str = "rk4",
+    tape: bool = False,
 ) -> tuple[wp.array, wp.array]:
-    """Integrate T = tau.shape[2] steps; returns (x, v), each [S, B, T+1, n] (index 0 = x0, v0)."""
+    """Integrate T = tau.shape[2] steps; returns (x, v), each [S, B, T+1, n] (index 0 = x0, v0).
+
+    tape=True also keeps every stage's network pass (and its stage states) in the model, so that a
+    following ``rollout_vjp`` of this trajectory skips recomputing them: the usual
+    memory-for-compute trade of reverse mode (about 4.8 MB per RK4 stage for B = 1024, n = 2,
+    width 64). Past ``TAPE_MAX_BYTES`` it falls back to the recomputing VJP. The latest taped
+    rollout of a model is the one kept."""
     b = _check(model, x0, v0, tau, substeps, method)
     t_steps = tau.shape[2]
+    if tape and _TapedRollout.fits(model, b, t_steps * substeps):
+        return _TapedRollout.cached(model, b, t_steps, method, dt, substeps).forward(x0, v0, tau)
     xs, vs = _trajectory(model, x0, v0, t_steps)
     sub = _SubStep.cached(model, b, method, dt / substeps)
     sub.load(x0, v0)
@@ -326,6 +335,9 @@ def rollout_vjp(
     s, t_steps, n = model.n_seeds, tau.shape[2], model.n_dof
     for name, arr in (("xs", xs), ("vs", vs), ("adj_xs", adj_xs), ("adj_vs", adj_vs)):
         check_array(name, arr, (s, b, t_steps + 1, n), model.scalar)
+    taped = model.graph_cache.get("tape")
+    if taped is not None and taped.matches(xs, vs, dt, substeps, method):
+        return taped.backward(adj_xs, adj_vs)
     key = ("adjoint", b, method, dt / substeps, substeps)
     if key not in model.graph_cache:
         model.graph_cache[key] = _AdjointStep(_Stepper(model, b, method), dt / substeps, substeps)
@@ -379,3 +391,102 @@ class _AdjointStep:
             wp.capture_launch(self.graph)
         else:
             self._step()
+
+
+class _TapedRollout:
+    """A rollout that keeps every stage's network pass (sub-step k's stages in workspace slots
+    4 k .. 4 k + 3, its stage states in its own _Stepper) and the adjoint over those passes, on
+    fixed buffers; on the CPU each is captured as one graph. One per (model, B, T, method, dt,
+    substeps) in ``model.graph_cache``; the trajectory of the latest forward is its tape."""
+
+    def __init__(self, model: StructuredModel, b: int, t_steps: int, method: str, dt: float, substeps: int):
+        s, n = model.n_seeds, model.n_dof
+
+        def z(*shape: int) -> wp.array:
+            return wp.zeros((s, b, *shape, n), dtype=model.scalar, device=model.device)
+
+        self.model, self.key = model, (t_steps, method, dt, substeps)
+        self.h, self.substeps, self.t_steps = dt / substeps, substeps, t_steps
+        self.steppers = [_Stepper(model, b, method, slot0=4 * k) for k in range(t_steps * substeps)]
+        self.x0, self.v0, self.tau = z(), z(), z(t_steps)
+        self.xs, self.vs, self.adj_xs, self.adj_vs = (z(t_steps + 1) for _ in range(4))
+        self.x, self.v, self.adj_x, self.adj_v, self.adj_u, self.adj_tau = z(), z(), z(), z(), z(), z(t_steps)
+        self.out: tuple[wp.array, wp.array] | None = None
+        self.fwd_graph = self.bwd_graph = None
+        model.reserve(b, slots=4 * t_steps * substeps)
+        if _may_capture(model):
+            self.fwd_graph = capture_graph(model.device, self._forward)
+            self.bwd_graph = capture_graph(model.device, self._backward)
+
+    @staticmethod
+    def fits(model: StructuredModel, b: int, sub_steps: int) -> bool:
+        ws = model.workspace(b, 0)
+        arrays = [ws.x, ws.jx, ws.adj_x, ws.adj_jx, ws.ld, ws.ch, ws.vec]
+        for buf in ws.nets.values():
+            arrays += [*buf.z, *buf.jz, *buf.h, *buf.jh, *buf.adj_z, *buf.adj_jz, buf.head, buf.jhead]
+        return 4 * sub_steps * sum(a.capacity for a in arrays) <= TAPE_MAX_BYTES
+
+    @classmethod
+    def cached(
+        cls, model: StructuredModel, b: int, t_steps: int, method: str, dt: float, substeps: int
+    ) -> _TapedRollout:
+        key = ("taped", b, t_steps, method, dt, substeps)
+        if key not in model.graph_cache:
+            model.graph_cache[key] = cls(model, b, t_steps, method, dt, substeps)
+        return model.graph_cache[key]
+
+    def _copy(self, x: wp.array, y: wp.array) -> None:
+        m = self.model
+        wp.launch(m._k("copy_kernel"), dim=self.steppers[0].dim, inputs=[x, y], device=m.device)
+
+    def _forward(self) -> None:
+        self._copy(self.x0, self.x)
+        self._copy(self.v0, self.v)
+        self._copy(self.x0, self.xs[:, :, 0])
+        self._copy(self.v0, self.vs[:, :, 0])
+        for t in range(self.t_steps):
+            u = self.tau[:, :, t]
+            for j in range(self.substeps):
+                self.steppers[t * self.substeps + j].step(self.x, self.v, u, self.h, self.x, self.v)
+            self._copy(self.x, self.xs[:, :, t + 1])
+            self._copy(self.v, self.vs[:, :, t + 1])
+
+    def _backward(self) -> None:
+        st0 = self.steppers[0]
+        self._copy(self.adj_xs[:, :, self.t_steps], self.adj_x)
+        self._copy(self.adj_vs[:, :, self.t_steps], self.adj_v)
+        for t in range(self.t_steps - 1, -1, -1):
+            u = self.tau[:, :, t]
+            self.adj_u.zero_()
+            for j in range(self.substeps - 1, -1, -1):
+                self.steppers[t * self.substeps + j].step_vjp(u, self.h, self.adj_x, self.adj_v, self.adj_u)
+            self._copy(self.adj_u, self.adj_tau[:, :, t])
+            st0._acc(self.adj_xs[:, :, t], 1.0, self.adj_x)
+            st0._acc(self.adj_vs[:, :, t], 1.0, self.adj_v)
+
+    def forward(self, x0: wp.array, v0: wp.array, tau: wp.array) -> tuple[wp.array, wp.array]:
+        """The trajectory (new arrays); this rollout becomes the model's tape."""
+        wp.copy(self.x0, x0)
+        wp.copy(self.v0, v0)
+        wp.copy(self.tau, tau)
+        if self.fwd_graph is not None:
+            wp.capture_launch(self.fwd_graph)
+        else:
+            self._forward()
+        self.out = (wp.clone(self.xs), wp.clone(self.vs))
+        self.model.graph_cache["tape"] = self
+        return self.out
+
+    def matches(self, xs: wp.array, vs: wp.array, dt: float, substeps: int, method: str) -> bool:
+        """Whether (xs, vs) is the trajectory of this tape's latest forward with these settings."""
+        same = self.out is not None and self.out[0] is xs and self.out[1] is vs
+        return same and self.key == (self.t_steps, method, dt, substeps)
+
+    def backward(self, adj_xs: wp.array, adj_vs: wp.array) -> tuple[wp.array, wp.array, wp.array]:
+        wp.copy(self.adj_xs, adj_xs)
+        wp.copy(self.adj_vs, adj_vs)
+        if self.bwd_graph is not None:
+            wp.capture_launch(self.bwd_graph)
+        else:
+            self._backward()
+        return wp.clone(self.adj_x), wp.clone(self.adj_v), wp.clone(self.adj_tau)
