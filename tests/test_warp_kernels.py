@@ -148,8 +148,9 @@ def test_hamiltonian_decomposition_matches_reference(n: int, act: str, dt: str) 
 )
 @pytest.mark.parametrize("dt", ["f32", "f64"])
 def test_launch_paths_match_reference(depth: int, b: int, shared: bool, dt: str) -> None:
-    """Per-layer launches (depth != 2), the fused depth-2 network, and network + dynamics fused
-    (B <= fuse_dynamics_max_states) or not (B = 70) all give the reference forward and inverse."""
+    """Per-layer launches (depth != 2), the fused depth-2 network, the inverse's network + dynamics
+    fused (B <= fuse_dynamics_max_states) or not (B = 70), and the lane-vector forward dynamics over
+    several blocks with padding lanes (B = 70) all give the reference forward and inverse."""
     dtype = torch.float32 if dt == "f32" else torch.float64
     ref, wm = _pair(_spec(2, "softplus", shared, depth=depth), "lagrangian", dtype)
     q, qd, tau = _states(2, b, 2, seed=2)

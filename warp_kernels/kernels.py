@@ -293,64 +293,6 @@ def lag_forward_kernel(
     )
 
 
-@wp.kernel
-def mlp2_lag_forward_kernel(
-    q_in: wp.array3d(dtype=Any),
-    sincos_in: wp.array(dtype=wp.int32),
-    ones_blk_in: wp.array(dtype=Any),
-    hyper_in: wp.array(dtype=Any),
-    n_diag: int,
-    act: int,
-    keep_blocks: int,
-    w0_in: wp.array3d(dtype=Any),
-    b0_in: wp.array2d(dtype=Any),
-    w1_in: wp.array3d(dtype=Any),
-    b1_in: wp.array2d(dtype=Any),
-    wh_in: wp.array3d(dtype=Any),
-    bh_in: wp.array2d(dtype=Any),
-    x_blk_out: wp.array3d(dtype=Any),
-    jx_blk_out: wp.array4d(dtype=Any),
-    z0_blk_out: wp.array3d(dtype=Any),
-    jz0_blk_out: wp.array4d(dtype=Any),
-    h0_blk_out: wp.array3d(dtype=Any),
-    jh0_blk_out: wp.array4d(dtype=Any),
-    z1_blk_out: wp.array3d(dtype=Any),
-    jz1_blk_out: wp.array4d(dtype=Any),
-    h1_blk_out: wp.array3d(dtype=Any),
-    jh1_blk_out: wp.array4d(dtype=Any),
-    z2_blk_out: wp.array3d(dtype=Any),
-    jz2_blk_out: wp.array4d(dtype=Any),
-    h2_blk_out: wp.array3d(dtype=Any),
-    jh2_blk_out: wp.array4d(dtype=Any),
-    head_out: wp.array3d(dtype=Any),
-    jhead_out: wp.array4d(dtype=Any),
-    v_row: int,
-    qd_in: wp.array3d(dtype=Any),
-    tau_in: wp.array3d(dtype=Any),
-    ld_ws: wp.array4d(dtype=Any),
-    ch_ws: wp.array4d(dtype=Any),
-    vec_ws: wp.array4d(dtype=Any),
-    qdd_out: wp.array3d(dtype=Any),
-):
-    """Shared-trunk depth-2 DeLaN forward model in one launch: mlp2_blk_fwd_kernel for the block,
-    then lag_forward_kernel for each of its states (head rows still in cache); per (s, block)."""
-    s, blk = wp.tid()
-    _mlp2_block(
-        s, blk, q_in, sincos_in, ones_blk_in, hyper_in, n_diag, act, keep_blocks, w0_in, b0_in, w1_in,
-        b1_in, wh_in, bh_in, x_blk_out, jx_blk_out, z0_blk_out, jz0_blk_out, h0_blk_out, jh0_blk_out,
-        z1_blk_out, jz1_blk_out, h1_blk_out, jh1_blk_out, z2_blk_out, jz2_blk_out, h2_blk_out,
-        jh2_blk_out, head_out, jhead_out,
-    )  # fmt: skip
-    nb = q_in.shape[1]
-    for lane in range(LANES):
-        b = blk * LANES + lane
-        if b < nb:
-            _lag_forward_state(
-                head_out, jhead_out, jhead_out, v_row, hyper_in, qd_in, tau_in, ld_ws, ch_ws, vec_ws,
-                qdd_out, s, b,
-            )  # fmt: skip
-
-
 @wp.func
 def _lag_inverse_adjoint(
     lz: wp.array3d(dtype=Any),
@@ -704,7 +646,6 @@ ALL_KERNELS = (
     lag_decomposition_kernel,
     mlp2_lag_decomposition_kernel,
     lag_forward_kernel,
-    mlp2_lag_forward_kernel,
     lag_inverse_bwd_kernel,
     lag_forward_bwd_kernel,
     ham_forward_kernel,

@@ -19,6 +19,7 @@ import numpy as np
 import warp as wp
 
 from warp_kernels import kernels as K
+from warp_kernels import lane_dynamics as LD
 from warp_kernels import network_kernels as NK
 from warp_kernels import row_kernels as RK
 from warp_kernels.errors import KernelShapeError
@@ -86,6 +87,9 @@ class Workspace:
     adj_q: wp.array
     adj_v: wp.array
     adj_tau: wp.array
+    ld_blk: wp.array
+    ch_blk: wp.array
+    dyn_blk: wp.array
     tmp: list[wp.array] = field(default_factory=list)
 
 
@@ -129,10 +133,9 @@ class StructuredModel:
     (allocated as zeros when omitted; ``zero_grads()`` resets them).
     """
 
-    # Depth-2 shared-trunk DeLaN with at most this many states per seed: network and dynamics in
-    # one launch (saves a launch, ~5 us: control-loop latency); larger batches run the two
-    # launches, which measured ~5-10 % faster at B = 1024 (the per-state dynamics loop vectorises
-    # worse inside the fused kernel).
+    # Depth-2 shared-trunk DeLaN with at most this many states per seed: the inverse model's
+    # network and (per-state) dynamics in one launch (saves a launch, ~5 us); the forward model of
+    # that network always runs fused, its dynamics on lane vectors (lane_dynamics).
     fuse_dynamics_max_states = 64
     # Depth-2 shared-trunk DeLaN with at most this many states per seed: one thread per state with
     # the lane vectors over a layer's rows (row_kernels), instead of 16 states per lane vector of
@@ -183,8 +186,10 @@ class StructuredModel:
 
     # ------------------------------------------------------------------ plumbing
     def _k(self, name: str) -> wp.Kernel:
-        row = RK.OVERLOADS[self.scalar].get(name)
-        return row if row is not None else K.kernel_for(name, self.scalar)
+        for table in (RK.OVERLOADS, LD.OVERLOADS):
+            if name in table[self.scalar]:
+                return table[self.scalar][name]
+        return K.kernel_for(name, self.scalar)
 
     def _launch(self, name: str, dim: Sequence[int], args: list[Any]) -> None:
         wp.launch(self._k(name), dim=tuple(dim), inputs=args, device=self.device)
@@ -251,6 +256,9 @@ class StructuredModel:
                 adj_q=z(s, b, n),
                 adj_v=z(s, b, n),
                 adj_tau=z(s, b, n),
+                ld_blk=zb(s, nb, n, n),
+                ch_blk=zb(s, nb, n, n),
+                dyn_blk=zb(s, nb, LD.DYN_WS_ROWS, n),
             )
         return self._ws[(n_states, slot)]
 
@@ -329,7 +337,7 @@ class StructuredModel:
         return ws
 
     def _fused(self, n_states: int) -> bool:
-        """Whether network and Lagrangian dynamics run as one launch (fuse_dynamics_max_states)."""
+        """Whether the inverse model's network and dynamics run as one launch (fuse_dynamics_max_states)."""
         sp = self.spec
         return n_states <= self.fuse_dynamics_max_states and sp.depth == 2 and sp.shared_trunk
 
@@ -379,7 +387,7 @@ class StructuredModel:
         return ws.tmp[:3]
 
     def _mlp2_args(self, net: str, q: wp.array, ws: Workspace, keep: bool) -> list[Any]:
-        """Arguments of mlp2_blk_fwd_kernel (the leading ones of mlp2_lag_forward_kernel)."""
+        """Arguments of mlp2_blk_fwd_kernel (the leading ones of the fused network + dynamics kernels)."""
         buf = ws.nets[net]
         n_diag = 0 if net == "vnet" else self.n_dof
         keep_blocks = int(keep or not self.device.is_cpu)
@@ -571,12 +579,12 @@ class StructuredModel:
             args = [*self._row_network_args(x, rw), v, tau, rw.ld, rw.ch, rw.vec, dv_out]
             self._launch("row_lag_forward_kernel", (s, b), args)
             return
-        if self.kind == "lagrangian" and self._fused(b):
-            wp.copy(dx_out, v)  # network and dynamics in one launch
+        if self.kind == "lagrangian" and self.spec.depth == 2 and self.spec.shared_trunk:
+            wp.copy(dx_out, v)  # network and dynamics (on lane vectors) in one launch per block
             ws = self.workspace(b, slot)
             args = self._mlp2_args("trunk", x, ws, keep)
-            args += [self.spec.n_chol, v, tau, ws.ld, ws.ch, ws.vec, dv_out]
-            self._launch("mlp2_lag_forward_kernel", (s, ws.n_blocks), args)
+            args += [self.spec.n_chol, v, tau, ws.ld_blk, ws.ch_blk, ws.dyn_blk, dv_out]
+            self._launch("mlp2_lag_forward_blk_kernel", (s, ws.n_blocks), args)
             return
         ws = self.eval_network(x, slot, keep)
         lz, ljz, _, vjz, v_row = self._heads(ws)
