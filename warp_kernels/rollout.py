@@ -13,6 +13,13 @@ a learned model; forward only.
 and (accumulated into ``model.grads``) every weight. It recomputes each step's stages from the
 stored trajectory (checkpointing at step boundaries) and runs the hand-written adjoint kernels in
 reverse: reverse mode over the forward-mode Jacobians of the network, i.e. exact second derivatives.
+After ``rollout(..., tape=True)`` it reuses the stage passes that rollout kept instead.
+
+Speed on the CPU: the launches of one (sub)step, or of its adjoint, are captured once into a Warp
+graph per model and shape (``model.graph_cache``) and replayed, which skips Warp's per-launch Python
+argument packing (~0.3 us per kernel argument; ~150 us per RK4 step otherwise). Capture happens
+only from the main thread, because Warp's CPU capture is process-wide; ``prepare_rollout`` builds
+a model's step there before worker threads roll out (one model per thread).
 """
 
 from __future__ import annotations
@@ -29,6 +36,7 @@ from warp_kernels.structured import StructuredModel, capture_graph, check_array
 
 METHODS = ("rk4", "euler", "symplectic_euler")
 TAPE_MAX_BYTES = 2 << 30  # largest network-pass tape rollout(tape=True) keeps (bytes)
+GRAPH_CACHE_SIZE = 8  # captured whole rollouts kept per model (distinct B, T, method, dt, ...)
 
 
 @dataclass
@@ -190,9 +198,10 @@ def rollout(
     rollout of a model is the one kept."""
     b = _check(model, x0, v0, tau, substeps, method)
     t_steps = tau.shape[2]
-    if tape and _TapedRollout.fits(model, b, t_steps * substeps):
-        return _TapedRollout.cached(model, b, t_steps, method, dt, substeps).forward(x0, v0, tau)
-    xs, vs = _trajectory(model, x0, v0, t_steps)
+    tape = tape and _GraphRollout.fits(model, b, t_steps * substeps)
+    if tape or _may_capture(model):
+        return _GraphRollout.cached(model, b, t_steps, method, dt, substeps, tape).forward(x0, v0, tau)
+    xs, vs = _trajectory(model, x0, v0, t_steps)  # a worker thread: per-step graphs if prepared
     sub = _SubStep.cached(model, b, method, dt / substeps)
     sub.load(x0, v0)
     for t in range(t_steps):
@@ -393,30 +402,38 @@ class _AdjointStep:
             self._step()
 
 
-class _TapedRollout:
-    """A rollout that keeps every stage's network pass (sub-step k's stages in workspace slots
-    4 k .. 4 k + 3, its stage states in its own _Stepper) and the adjoint over those passes, on
-    fixed buffers; on the CPU each is captured as one graph. One per (model, B, T, method, dt,
-    substeps) in ``model.graph_cache``; the trajectory of the latest forward is its tape."""
+class _GraphRollout:
+    """A whole rollout of T steps on fixed buffers, on the CPU captured as one graph (a replay runs
+    every launch natively: at B = 1 a step costs a few microseconds of kernels, not ~100 us of
+    Python). tape=True also keeps every stage's network pass (sub-step k's stages in workspace
+    slots 4 k .. 4 k + 3, its stage states in its own _Stepper) and holds the adjoint over those
+    passes, another graph; the latest taped forward of a model is its tape. Cached per (model, B,
+    T, method, dt, substeps, tape) in ``model.graph_cache`` (at most GRAPH_CACHE_SIZE of them)."""
 
-    def __init__(self, model: StructuredModel, b: int, t_steps: int, method: str, dt: float, substeps: int):
+    def __init__(
+        self, model: StructuredModel, b: int, t_steps: int, method: str, dt: float, substeps: int, tape: bool
+    ):
         s, n = model.n_seeds, model.n_dof
 
         def z(*shape: int) -> wp.array:
             return wp.zeros((s, b, *shape, n), dtype=model.scalar, device=model.device)
 
-        self.model, self.key = model, (t_steps, method, dt, substeps)
+        self.model, self.key, self.tape = model, (t_steps, method, dt, substeps), tape
         self.h, self.substeps, self.t_steps = dt / substeps, substeps, t_steps
-        self.steppers = [_Stepper(model, b, method, slot0=4 * k) for k in range(t_steps * substeps)]
-        self.x0, self.v0, self.tau = z(), z(), z(t_steps)
-        self.xs, self.vs, self.adj_xs, self.adj_vs = (z(t_steps + 1) for _ in range(4))
-        self.x, self.v, self.adj_x, self.adj_v, self.adj_u, self.adj_tau = z(), z(), z(), z(), z(), z(t_steps)
+        count = t_steps * substeps if tape else 1
+        self.steppers = [_Stepper(model, b, method, slot0=4 * k) for k in range(count)]
+        self.x0, self.v0, self.tau, self.x, self.v = z(), z(), z(t_steps), z(), z()
+        self.xs, self.vs = z(t_steps + 1), z(t_steps + 1)
+        if tape:
+            self.adj_xs, self.adj_vs = z(t_steps + 1), z(t_steps + 1)
+            self.adj_x, self.adj_v, self.adj_u, self.adj_tau = z(), z(), z(), z(t_steps)
         self.out: tuple[wp.array, wp.array] | None = None
         self.fwd_graph = self.bwd_graph = None
-        model.reserve(b, slots=4 * t_steps * substeps)
+        model.reserve(b, slots=4 * count if tape else 1)
         if _may_capture(model):
             self.fwd_graph = capture_graph(model.device, self._forward)
-            self.bwd_graph = capture_graph(model.device, self._backward)
+            if tape:
+                self.bwd_graph = capture_graph(model.device, self._backward)
 
     @staticmethod
     def fits(model: StructuredModel, b: int, sub_steps: int) -> bool:
@@ -428,12 +445,16 @@ class _TapedRollout:
 
     @classmethod
     def cached(
-        cls, model: StructuredModel, b: int, t_steps: int, method: str, dt: float, substeps: int
-    ) -> _TapedRollout:
-        key = ("taped", b, t_steps, method, dt, substeps)
-        if key not in model.graph_cache:
-            model.graph_cache[key] = cls(model, b, t_steps, method, dt, substeps)
-        return model.graph_cache[key]
+        cls, model: StructuredModel, b: int, t_steps: int, method: str, dt: float, substeps: int, tape: bool
+    ) -> _GraphRollout:
+        key = ("rollout", b, t_steps, method, dt, substeps, tape)
+        cache = model.graph_cache
+        if key not in cache:
+            older = [k for k in cache if k[0] == "rollout"]
+            for k in older[: max(0, len(older) - GRAPH_CACHE_SIZE + 1)]:
+                del cache[k]  # the oldest first (dicts keep insertion order)
+            cache[key] = cls(model, b, t_steps, method, dt, substeps, tape)
+        return cache[key]
 
     def _copy(self, x: wp.array, y: wp.array) -> None:
         m = self.model
@@ -447,7 +468,8 @@ class _TapedRollout:
         for t in range(self.t_steps):
             u = self.tau[:, :, t]
             for j in range(self.substeps):
-                self.steppers[t * self.substeps + j].step(self.x, self.v, u, self.h, self.x, self.v)
+                stepper = self.steppers[t * self.substeps + j if self.tape else 0]
+                stepper.step(self.x, self.v, u, self.h, self.x, self.v, keep=self.tape)
             self._copy(self.x, self.xs[:, :, t + 1])
             self._copy(self.v, self.vs[:, :, t + 1])
 
@@ -465,7 +487,7 @@ class _TapedRollout:
             st0._acc(self.adj_vs[:, :, t], 1.0, self.adj_v)
 
     def forward(self, x0: wp.array, v0: wp.array, tau: wp.array) -> tuple[wp.array, wp.array]:
-        """The trajectory (new arrays); this rollout becomes the model's tape."""
+        """The trajectory (new arrays); a taped rollout becomes the model's tape."""
         wp.copy(self.x0, x0)
         wp.copy(self.v0, v0)
         wp.copy(self.tau, tau)
@@ -474,7 +496,8 @@ class _TapedRollout:
         else:
             self._forward()
         self.out = (wp.clone(self.xs), wp.clone(self.vs))
-        self.model.graph_cache["tape"] = self
+        if self.tape:
+            self.model.graph_cache["tape"] = self
         return self.out
 
     def matches(self, xs: wp.array, vs: wp.array, dt: float, substeps: int, method: str) -> bool:
