@@ -199,7 +199,8 @@ def rollout(
     b = _check(model, x0, v0, tau, substeps, method)
     t_steps = tau.shape[2]
     tape = tape and _GraphRollout.fits(model, b, t_steps * substeps)
-    if tape or _may_capture(model):
+    prepared = ("rollout", b, t_steps, method, dt, substeps, tape) in model.graph_cache
+    if tape or prepared or _may_capture(model):
         return _GraphRollout.cached(model, b, t_steps, method, dt, substeps, tape).forward(x0, v0, tau)
     xs, vs = _trajectory(model, x0, v0, t_steps)  # a worker thread: per-step graphs if prepared
     sub = _SubStep.cached(model, b, method, dt / substeps)
@@ -210,14 +211,24 @@ def rollout(
 
 
 def prepare_rollout(
-    model: StructuredModel, n_states: int, dt: float, substeps: int = 1, method: str = "rk4"
+    model: StructuredModel,
+    n_states: int,
+    dt: float,
+    substeps: int = 1,
+    method: str = "rk4",
+    steps: int | None = None,
 ) -> None:
-    """Build (on the CPU: capture) the integrator step that ``rollout`` of B = n_states states uses,
-    now. Graphs are captured from the main thread only (Warp's CPU capture is process-wide): call
-    this there before rolling out from worker threads (one model per thread)."""
+    """Build (on the CPU: capture) now what ``rollout`` of B = n_states states uses: the whole
+    rollout of ``steps`` steps as one graph, or (steps=None) one graph per step for any T.
+    Graphs are captured from the main thread only (Warp's CPU capture is process-wide, so no
+    other thread may issue Warp work meanwhile): call this there before rolling out from worker
+    threads (one model per thread), which then replay them."""
     if method not in METHODS:
         raise KernelShapeError(f"method must be one of {METHODS}, got {method!r}")
-    _SubStep.cached(model, n_states, method, dt / substeps)
+    if steps is None:
+        _SubStep.cached(model, n_states, method, dt / substeps)
+    else:
+        _GraphRollout.cached(model, n_states, steps, method, dt, substeps, False)
 
 
 def _trajectory(model: StructuredModel, x0: wp.array, v0: wp.array, steps: int) -> tuple[wp.array, wp.array]:
