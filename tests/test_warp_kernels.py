@@ -298,8 +298,7 @@ def test_rollouts_from_worker_threads_equal_the_main_thread() -> None:
 
     inputs = [_traj_inputs(2, 3, 8, 2, seed=k) for k in range(2)]
     models = [_pair(_spec(2, "softplus"), "lagrangian")[1] for _ in range(4)]
-    prepare_rollout(models[0], 3, 0.01)  # per-step graphs; model 1: the whole rollout's graph;
-    prepare_rollout(models[1], 3, 0.01, steps=8)  # the others build their steps uncaptured in a worker
+    prepare_rollout(models[0], 3, 8, 0.01)  # captured; the others build their steps uncaptured in a worker
     want = [
         _T(rollout(_pair(_spec(2, "softplus"), "lagrangian")[1], *(_W(t) for t in x), 0.01)[0])
         for x in inputs

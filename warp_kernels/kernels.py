@@ -522,6 +522,41 @@ def copy_kernel(x_in: wp.array3d(dtype=Any), y_out: wp.array3d(dtype=Any)):
 
 
 @wp.kernel
+def load_step_kernel(
+    seq_in: wp.array4d(dtype=Any), t_in: wp.array(dtype=wp.int32), y_out: wp.array3d(dtype=Any)
+):
+    """y = seq[:, :, t] for the step t held on the device (a step graph reads its own torque)."""
+    s, c = wp.tid()
+    t = t_in[0]
+    for b in range(c * EW_STATES, wp.min(c * EW_STATES + EW_STATES, y_out.shape[1])):
+        for j in range(y_out.shape[2]):
+            y_out[s, b, j] = seq_in[s, b, t, j]
+
+
+@wp.kernel
+def store_step_kernel(
+    x_in: wp.array3d(dtype=Any),
+    v_in: wp.array3d(dtype=Any),
+    t_in: wp.array(dtype=wp.int32),
+    xs_out: wp.array4d(dtype=Any),
+    vs_out: wp.array4d(dtype=Any),
+):
+    """xs[:, :, t + 1] = x and vs[:, :, t + 1] = v for the step t held on the device."""
+    s, c = wp.tid()
+    t = t_in[0] + 1
+    for b in range(c * EW_STATES, wp.min(c * EW_STATES + EW_STATES, x_in.shape[1])):
+        for j in range(x_in.shape[2]):
+            xs_out[s, b, t, j] = x_in[s, b, j]
+            vs_out[s, b, t, j] = v_in[s, b, j]
+
+
+@wp.kernel
+def count_step_kernel(t_inout: wp.array(dtype=wp.int32)):
+    """t += 1 (the step counter of a step graph); dim 1."""
+    t_inout[0] = t_inout[0] + 1
+
+
+@wp.kernel
 def accumulate_kernel(x_in: wp.array3d(dtype=Any), h: Any, y_inout: wp.array3d(dtype=Any)):
     """y += h x, element-wise (the adjoint of axpy); y_inout is read and written."""
     s, c = wp.tid()
@@ -656,6 +691,9 @@ ALL_KERNELS = (
     axpy_kernel,
     accumulate_kernel,
     copy_kernel,
+    load_step_kernel,
+    store_step_kernel,
+    count_step_kernel,
     axpy_pair_kernel,
     rk4_combine_pair_kernel,
     rk4_stage_adjoints_kernel,
@@ -682,6 +720,9 @@ def _make_overloads() -> dict[Any, dict[str, wp.Kernel]]:
     for scalar in (wp.float32, wp.float64):
         table[scalar] = {}
         for kern in ALL_KERNELS:
+            if not kern.is_generic:  # no scalar-typed arguments (count_step_kernel)
+                table[scalar][kern.key] = kern
+                continue
             types = {a.label: _concrete(a.label, a.type, scalar) for a in kern.adj.args}
             table[scalar][kern.key] = wp.overload(kern, types)
     return table

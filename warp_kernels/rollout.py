@@ -198,37 +198,82 @@ def rollout(
     rollout of a model is the one kept."""
     b = _check(model, x0, v0, tau, substeps, method)
     t_steps = tau.shape[2]
-    tape = tape and _GraphRollout.fits(model, b, t_steps * substeps)
-    prepared = ("rollout", b, t_steps, method, dt, substeps, tape) in model.graph_cache
-    if tape or prepared or _may_capture(model):
-        return _GraphRollout.cached(model, b, t_steps, method, dt, substeps, tape).forward(x0, v0, tau)
-    xs, vs = _trajectory(model, x0, v0, t_steps)  # a worker thread: per-step graphs if prepared
-    sub = _SubStep.cached(model, b, method, dt / substeps)
-    sub.load(x0, v0)
-    for t in range(t_steps):
-        _advance(sub, xs, vs, t, tau[:, :, t], substeps)
-    return xs, vs
+    if tape and _GraphRollout.fits(model, b, t_steps * substeps):
+        return _GraphRollout.cached(model, b, t_steps, method, dt, substeps, True).forward(x0, v0, tau)
+    return _StepGraph.cached(model, b, t_steps, method, dt, substeps).run(x0, v0, tau)
 
 
 def prepare_rollout(
-    model: StructuredModel,
-    n_states: int,
-    dt: float,
-    substeps: int = 1,
-    method: str = "rk4",
-    steps: int | None = None,
+    model: StructuredModel, n_states: int, steps: int, dt: float, substeps: int = 1, method: str = "rk4"
 ) -> None:
-    """Build (on the CPU: capture) now what ``rollout`` of B = n_states states uses: the whole
-    rollout of ``steps`` steps as one graph, or (steps=None) one graph per step for any T.
-    Graphs are captured from the main thread only (Warp's CPU capture is process-wide, so no
-    other thread may issue Warp work meanwhile): call this there before rolling out from worker
-    threads (one model per thread), which then replay them."""
+    """Build (on the CPU: capture) now the step graph that ``rollout`` of B = n_states states and
+    T = steps uses. Graphs are captured from the main thread only (Warp's CPU capture is
+    process-wide, so no other thread may issue Warp work meanwhile): call this there before
+    rolling out from worker threads (one model per thread), which then replay it."""
     if method not in METHODS:
         raise KernelShapeError(f"method must be one of {METHODS}, got {method!r}")
-    if steps is None:
-        _SubStep.cached(model, n_states, method, dt / substeps)
-    else:
-        _GraphRollout.cached(model, n_states, steps, method, dt, substeps, False)
+    _StepGraph.cached(model, n_states, steps, method, dt, substeps)
+
+
+class _StepGraph:
+    """One trajectory step on fixed buffers with the step index t held on the device: it reads its
+    torque from tau[:, :, t], runs the sub-steps in place on (x, v), stores xs[:, :, t + 1] and
+    increments t. On the CPU captured once (from the main thread) into a Warp graph, so a rollout
+    is T replays, each running every launch natively (~10 launches of an RK4 step without Warp's
+    Python argument packing, ~0.3 us per kernel argument). One per (model, B, T, method, dt,
+    substeps) in ``model.graph_cache`` (at most GRAPH_CACHE_SIZE), so a model is not thread-safe."""
+
+    def __init__(self, model: StructuredModel, b: int, t_steps: int, method: str, dt: float, substeps: int):
+        s, n = model.n_seeds, model.n_dof
+
+        def z(*shape: int) -> wp.array:
+            return wp.zeros((s, b, *shape, n), dtype=model.scalar, device=model.device)
+
+        self.stepper, self.h = _Stepper(model, b, method), dt / substeps
+        self.substeps, self.t_steps = substeps, t_steps
+        self.x, self.v, self.u, self.tau = z(), z(), z(), z(t_steps)
+        self.xs, self.vs = z(t_steps + 1), z(t_steps + 1)
+        self.t = wp.zeros(1, dtype=wp.int32, device=model.device)
+        self.graph = None
+        if _may_capture(model):
+            model.reserve(b)
+            self.graph = capture_graph(model.device, self._step)
+
+    @classmethod
+    def cached(
+        cls, model: StructuredModel, b: int, t_steps: int, method: str, dt: float, substeps: int
+    ) -> _StepGraph:
+        key = ("steps", b, t_steps, method, dt, substeps)
+        cache = model.graph_cache
+        if key not in cache:
+            older = [k for k in cache if k[0] == "steps"]
+            for k in older[: max(0, len(older) - GRAPH_CACHE_SIZE + 1)]:
+                del cache[k]  # the oldest first (dicts keep insertion order)
+            cache[key] = cls(model, b, t_steps, method, dt, substeps)
+        return cache[key]
+
+    def _step(self) -> None:
+        st, m = self.stepper, self.stepper.m
+        wp.launch(m._k("load_step_kernel"), dim=st.dim, inputs=[self.tau, self.t, self.u], device=m.device)
+        for _ in range(self.substeps):
+            st.step(self.x, self.v, self.u, self.h, self.x, self.v, keep=False)
+        args = [self.x, self.v, self.t, self.xs, self.vs]
+        wp.launch(m._k("store_step_kernel"), dim=st.dim, inputs=args, device=m.device)
+        wp.launch(m._k("count_step_kernel"), dim=1, inputs=[self.t], device=m.device)
+
+    def run(self, x0: wp.array, v0: wp.array, tau: wp.array) -> tuple[wp.array, wp.array]:
+        """The trajectory (new arrays) from (x0, v0) under tau [S, B, T, n]."""
+        wp.copy(self.tau, tau)
+        for buf, arr, traj in ((self.x, x0, self.xs), (self.v, v0, self.vs)):
+            wp.copy(buf, arr)
+            wp.copy(traj[:, :, 0], arr)
+        self.t.zero_()
+        for _ in range(self.t_steps):
+            if self.graph is not None:
+                wp.capture_launch(self.graph)
+            else:
+                self._step()
+        return wp.clone(self.xs), wp.clone(self.vs)
 
 
 def _trajectory(model: StructuredModel, x0: wp.array, v0: wp.array, steps: int) -> tuple[wp.array, wp.array]:
@@ -431,7 +476,7 @@ class _GraphRollout:
 
         self.model, self.key, self.tape = model, (t_steps, method, dt, substeps), tape
         self.h, self.substeps, self.t_steps = dt / substeps, substeps, t_steps
-        count = t_steps * substeps if tape else 1
+        count = t_steps * substeps if tape else 1  # (tape=False is served by _StepGraph)
         self.steppers = [_Stepper(model, b, method, slot0=4 * k) for k in range(count)]
         self.x0, self.v0, self.tau, self.x, self.v = z(), z(), z(t_steps), z(), z()
         self.xs, self.vs = z(t_steps + 1), z(t_steps + 1)
