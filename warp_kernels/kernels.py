@@ -715,11 +715,13 @@ def _concrete(label: str, arg_type: Any, scalar: Any) -> Any:
     return arg_type
 
 
-def _make_overloads() -> dict[Any, dict[str, wp.Kernel]]:
+def make_overloads(kernels: tuple[wp.Kernel, ...]) -> dict[Any, dict[str, wp.Kernel]]:
+    """{scalar: {kernel name: its float32 / float64 overload}} for generic kernels of this package
+    (arguments labelled ``*_blk_*`` become lane-vector arrays); non-generic kernels as they are."""
     table: dict[Any, dict[str, wp.Kernel]] = {}
     for scalar in (wp.float32, wp.float64):
         table[scalar] = {}
-        for kern in ALL_KERNELS:
+        for kern in kernels:
             if not kern.is_generic:  # no scalar-typed arguments (count_step_kernel)
                 table[scalar][kern.key] = kern
                 continue
@@ -728,7 +730,7 @@ def _make_overloads() -> dict[Any, dict[str, wp.Kernel]]:
     return table
 
 
-OVERLOADS = _make_overloads()
+OVERLOADS = make_overloads(ALL_KERNELS)
 
 
 def kernel_for(name: str, scalar: Any) -> wp.Kernel:

@@ -18,7 +18,7 @@ from typing import Any
 
 import warp as wp
 
-from warp_kernels.kernels import _concrete
+from warp_kernels.kernels import make_overloads
 from warp_kernels.network_kernels import ACT_SOFTPLUS, CPU_FLAGS, LANES, _act_slope_vec, _mlp2_block
 
 wp.set_module_options({"enable_backward": False, "cpu_compiler_flags": CPU_FLAGS})
@@ -210,12 +210,4 @@ def mlp2_lag_forward_blk_kernel(
                 qdd_out[s, b, j] = qdd[lane]
 
 
-def _make_overloads() -> dict[Any, dict[str, wp.Kernel]]:
-    k = mlp2_lag_forward_blk_kernel
-    return {
-        scalar: {k.key: wp.overload(k, {a.label: _concrete(a.label, a.type, scalar) for a in k.adj.args})}
-        for scalar in (wp.float32, wp.float64)
-    }
-
-
-OVERLOADS = _make_overloads()
+OVERLOADS = make_overloads((mlp2_lag_forward_blk_kernel,))

@@ -27,6 +27,7 @@ from __future__ import annotations
 import threading
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import warp as wp
 
@@ -36,7 +37,7 @@ from warp_kernels.structured import StructuredModel, capture_graph, check_array
 
 METHODS = ("rk4", "euler", "symplectic_euler")
 TAPE_MAX_BYTES = 2 << 30  # largest network-pass tape rollout(tape=True) keeps (bytes)
-GRAPH_CACHE_SIZE = 8  # captured whole rollouts kept per model (distinct B, T, method, dt, ...)
+GRAPH_CACHE_SIZE = 8  # cached integrators of one kind kept per model (distinct B, T, method, dt, ...)
 
 
 @dataclass
@@ -198,9 +199,10 @@ def rollout(
     rollout of a model is the one kept."""
     b = _check(model, x0, v0, tau, substeps, method)
     t_steps = tau.shape[2]
-    if tape and _GraphRollout.fits(model, b, t_steps * substeps):
-        return _GraphRollout.cached(model, b, t_steps, method, dt, substeps, True).forward(x0, v0, tau)
-    return _StepGraph.cached(model, b, t_steps, method, dt, substeps).run(x0, v0, tau)
+    key = (b, t_steps, method, dt, substeps)
+    if tape and _TapedRollout.fits(model, b, t_steps * substeps):
+        return _cached(model, ("taped", *key), lambda: _TapedRollout(model, *key)).forward(x0, v0, tau)
+    return _cached(model, ("steps", *key), lambda: _StepGraph(model, *key)).run(x0, v0, tau)
 
 
 def prepare_rollout(
@@ -212,7 +214,20 @@ def prepare_rollout(
     rolling out from worker threads (one model per thread), which then replay it."""
     if method not in METHODS:
         raise KernelShapeError(f"method must be one of {METHODS}, got {method!r}")
-    _StepGraph.cached(model, n_states, steps, method, dt, substeps)
+    key = (n_states, steps, method, dt, substeps)
+    _cached(model, ("steps", *key), lambda: _StepGraph(model, *key))
+
+
+def _cached(model: StructuredModel, key: tuple[Any, ...], make: Callable[[], Any]) -> Any:
+    """``model.graph_cache[key]``, made on a miss; at most GRAPH_CACHE_SIZE entries of key[0]'s
+    kind are kept (the oldest dropped first: dicts keep insertion order)."""
+    cache = model.graph_cache
+    if key not in cache:
+        older = [k for k in cache if k[0] == key[0]]
+        for k in older[: max(0, len(older) - GRAPH_CACHE_SIZE + 1)]:
+            del cache[k]
+        cache[key] = make()
+    return cache[key]
 
 
 class _StepGraph:
@@ -238,19 +253,6 @@ class _StepGraph:
         if _may_capture(model):
             model.reserve(b)
             self.graph = capture_graph(model.device, self._step)
-
-    @classmethod
-    def cached(
-        cls, model: StructuredModel, b: int, t_steps: int, method: str, dt: float, substeps: int
-    ) -> _StepGraph:
-        key = ("steps", b, t_steps, method, dt, substeps)
-        cache = model.graph_cache
-        if key not in cache:
-            older = [k for k in cache if k[0] == "steps"]
-            for k in older[: max(0, len(older) - GRAPH_CACHE_SIZE + 1)]:
-                del cache[k]  # the oldest first (dicts keep insertion order)
-            cache[key] = cls(model, b, t_steps, method, dt, substeps)
-        return cache[key]
 
     def _step(self) -> None:
         st, m = self.stepper, self.stepper.m
@@ -306,13 +308,6 @@ class _SubStep:
             stepper.m.reserve(self.x.shape[1])
             self.graph = capture_graph(stepper.m.device, self._step)
 
-    @classmethod
-    def cached(cls, model: StructuredModel, b: int, method: str, h: float) -> _SubStep:
-        key = ("step", b, method, h)
-        if key not in model.graph_cache:
-            model.graph_cache[key] = cls(_Stepper(model, b, method), h)
-        return model.graph_cache[key]
-
     def load(self, x: wp.array, v: wp.array) -> None:
         wp.copy(self.x, x)
         wp.copy(self.v, v)
@@ -366,7 +361,8 @@ def rollout_closed_loop(
     us = wp.zeros((s, b, steps, n), dtype=model.scalar, device=model.device)
     _check(model, x0, v0, us, substeps, method)
     xs, vs = _trajectory(model, x0, v0, steps)
-    sub = _SubStep.cached(model, b, method, dt / substeps)
+    h = dt / substeps
+    sub = _cached(model, ("step", b, method, h), lambda: _SubStep(_Stepper(model, b, method), h))
     sub.load(x0, v0)
     x, v, u = sub.stepper.z(), sub.stepper.z(), sub.stepper.z()  # what the controller sees and writes
     for t in range(steps):
@@ -404,9 +400,7 @@ def rollout_vjp(
     if taped is not None and taped.matches(xs, vs, dt, substeps, method):
         return taped.backward(adj_xs, adj_vs)
     key = ("adjoint", b, method, dt / substeps, substeps)
-    if key not in model.graph_cache:
-        model.graph_cache[key] = _AdjointStep(_Stepper(model, b, method), dt / substeps, substeps)
-    adj = model.graph_cache[key]
+    adj = _cached(model, key, lambda: _AdjointStep(_Stepper(model, b, method), dt / substeps, substeps))
     adj_tau = wp.zeros((s, b, t_steps, n), dtype=model.scalar, device=model.device)
     wp.copy(adj.adj_x, adj_xs[:, :, t_steps])
     wp.copy(adj.adj_v, adj_vs[:, :, t_steps])
@@ -458,59 +452,39 @@ class _AdjointStep:
             self._step()
 
 
-class _GraphRollout:
-    """A whole rollout of T steps on fixed buffers, on the CPU captured as one graph (a replay runs
-    every launch natively: at B = 1 a step costs a few microseconds of kernels, not ~100 us of
-    Python). tape=True also keeps every stage's network pass (sub-step k's stages in workspace
-    slots 4 k .. 4 k + 3, its stage states in its own _Stepper) and holds the adjoint over those
-    passes, another graph; the latest taped forward of a model is its tape. Cached per (model, B,
-    T, method, dt, substeps, tape) in ``model.graph_cache`` (at most GRAPH_CACHE_SIZE of them)."""
+class _TapedRollout:
+    """A rollout that keeps every stage's network pass (sub-step k's stages in workspace slots
+    4 k .. 4 k + 3, its stage states in its own _Stepper) and the adjoint over those passes, on
+    fixed buffers; on the CPU each is captured as one graph. Cached per (model, B, T, method, dt,
+    substeps) in ``model.graph_cache`` (at most GRAPH_CACHE_SIZE); the trajectory of a model's
+    latest taped forward is its tape."""
 
-    def __init__(
-        self, model: StructuredModel, b: int, t_steps: int, method: str, dt: float, substeps: int, tape: bool
-    ):
+    def __init__(self, model: StructuredModel, b: int, t_steps: int, method: str, dt: float, substeps: int):
         s, n = model.n_seeds, model.n_dof
 
         def z(*shape: int) -> wp.array:
             return wp.zeros((s, b, *shape, n), dtype=model.scalar, device=model.device)
 
-        self.model, self.key, self.tape = model, (t_steps, method, dt, substeps), tape
+        self.model, self.key = model, (t_steps, method, dt, substeps)
         self.h, self.substeps, self.t_steps = dt / substeps, substeps, t_steps
-        count = t_steps * substeps if tape else 1  # (tape=False is served by _StepGraph)
-        self.steppers = [_Stepper(model, b, method, slot0=4 * k) for k in range(count)]
+        self.steppers = [_Stepper(model, b, method, slot0=4 * k) for k in range(t_steps * substeps)]
         self.x0, self.v0, self.tau, self.x, self.v = z(), z(), z(t_steps), z(), z()
-        self.xs, self.vs = z(t_steps + 1), z(t_steps + 1)
-        if tape:
-            self.adj_xs, self.adj_vs = z(t_steps + 1), z(t_steps + 1)
-            self.adj_x, self.adj_v, self.adj_u, self.adj_tau = z(), z(), z(), z(t_steps)
+        self.xs, self.vs, self.adj_xs, self.adj_vs = (z(t_steps + 1) for _ in range(4))
+        self.adj_x, self.adj_v, self.adj_u, self.adj_tau = z(), z(), z(), z(t_steps)
         self.out: tuple[wp.array, wp.array] | None = None
         self.fwd_graph = self.bwd_graph = None
-        model.reserve(b, slots=4 * count if tape else 1)
+        model.reserve(b, slots=4 * len(self.steppers))
         if _may_capture(model):
             self.fwd_graph = capture_graph(model.device, self._forward)
-            if tape:
-                self.bwd_graph = capture_graph(model.device, self._backward)
+            self.bwd_graph = capture_graph(model.device, self._backward)
 
     @staticmethod
     def fits(model: StructuredModel, b: int, sub_steps: int) -> bool:
         ws = model.workspace(b, 0)
-        arrays = [ws.x, ws.jx, ws.adj_x, ws.adj_jx, ws.ld, ws.ch, ws.vec]
+        arrays = [ws.x, ws.jx, ws.adj_x, ws.adj_jx, ws.ld, ws.ch, ws.vec, ws.ld_blk, ws.ch_blk, ws.dyn_blk]
         for buf in ws.nets.values():
             arrays += [*buf.z, *buf.jz, *buf.h, *buf.jh, *buf.adj_z, *buf.adj_jz, buf.head, buf.jhead]
         return 4 * sub_steps * sum(a.capacity for a in arrays) <= TAPE_MAX_BYTES
-
-    @classmethod
-    def cached(
-        cls, model: StructuredModel, b: int, t_steps: int, method: str, dt: float, substeps: int, tape: bool
-    ) -> _GraphRollout:
-        key = ("rollout", b, t_steps, method, dt, substeps, tape)
-        cache = model.graph_cache
-        if key not in cache:
-            older = [k for k in cache if k[0] == "rollout"]
-            for k in older[: max(0, len(older) - GRAPH_CACHE_SIZE + 1)]:
-                del cache[k]  # the oldest first (dicts keep insertion order)
-            cache[key] = cls(model, b, t_steps, method, dt, substeps, tape)
-        return cache[key]
 
     def _copy(self, x: wp.array, y: wp.array) -> None:
         m = self.model
@@ -524,8 +498,7 @@ class _GraphRollout:
         for t in range(self.t_steps):
             u = self.tau[:, :, t]
             for j in range(self.substeps):
-                stepper = self.steppers[t * self.substeps + j if self.tape else 0]
-                stepper.step(self.x, self.v, u, self.h, self.x, self.v, keep=self.tape)
+                self.steppers[t * self.substeps + j].step(self.x, self.v, u, self.h, self.x, self.v)
             self._copy(self.x, self.xs[:, :, t + 1])
             self._copy(self.v, self.vs[:, :, t + 1])
 
@@ -543,7 +516,7 @@ class _GraphRollout:
             st0._acc(self.adj_vs[:, :, t], 1.0, self.adj_v)
 
     def forward(self, x0: wp.array, v0: wp.array, tau: wp.array) -> tuple[wp.array, wp.array]:
-        """The trajectory (new arrays); a taped rollout becomes the model's tape."""
+        """The trajectory (new arrays); this rollout becomes the model's tape."""
         wp.copy(self.x0, x0)
         wp.copy(self.v0, v0)
         wp.copy(self.tau, tau)
@@ -552,8 +525,7 @@ class _GraphRollout:
         else:
             self._forward()
         self.out = (wp.clone(self.xs), wp.clone(self.vs))
-        if self.tape:
-            self.model.graph_cache["tape"] = self
+        self.model.graph_cache["tape"] = self
         return self.out
 
     def matches(self, xs: wp.array, vs: wp.array, dt: float, substeps: int, method: str) -> bool:

@@ -18,7 +18,7 @@ from typing import Any
 
 import warp as wp
 
-from warp_kernels.kernels import _concrete, _lag_decomposition_state, _lag_forward_state
+from warp_kernels.kernels import _lag_decomposition_state, _lag_forward_state, make_overloads
 from warp_kernels.network_kernels import CPU_FLAGS, LANES, _act_slope_vec, _sigmoid, _softplus
 
 wp.set_module_options({"enable_backward": False, "cpu_compiler_flags": CPU_FLAGS})
@@ -293,15 +293,4 @@ def row_lag_decomposition_kernel(
     )  # fmt: skip
 
 
-def _make_overloads() -> dict[Any, dict[str, wp.Kernel]]:
-    kernels = (row_lag_forward_kernel, row_lag_decomposition_kernel)
-    table: dict[Any, dict[str, wp.Kernel]] = {}
-    for scalar in (wp.float32, wp.float64):
-        table[scalar] = {
-            k.key: wp.overload(k, {a.label: _concrete(a.label, a.type, scalar) for a in k.adj.args})
-            for k in kernels
-        }
-    return table
-
-
-OVERLOADS = _make_overloads()
+OVERLOADS = make_overloads((row_lag_forward_kernel, row_lag_decomposition_kernel))
