@@ -12,7 +12,9 @@ plus its gradient w.r.t. all weights (numpy has none). Each core count c runs in
 pinned to cores 0..c-1 (``os.sched_setaffinity``) with c framework threads (Warp: the batch split
 over c Python threads). ``--quick``: n = 2, width 64, batch 1024 and 4096, one core. The JSON has
 "rows" and "train" (the issue's contract) plus "latency" (Warp single-state forward/inverse, us).
-JAX is optional (``pip install .[bench]``); missing frameworks are skipped with a note.
+JAX comes with ``pip install -c constraints.txt -e '.[dev,bench]'``. Before timing, every peer's
+package must be at its ``constraints.txt`` version (``benchmarks.environment``; ``--any-versions``
+times whatever is installed); the JSON records the versions and the CPU model.
 """
 
 from __future__ import annotations
@@ -27,6 +29,8 @@ from collections.abc import Callable
 from typing import Any
 
 import numpy as np
+
+from benchmarks.environment import cpu_model, installed_version, require_constrained
 
 DT = 0.002
 DEPTH = 2
@@ -347,18 +351,17 @@ class JaxImpl(Impl):
 # ----------------------------------------------------------------------------- driver
 def _make_impls(names: list[str], notes: list[str], cores: int = 1) -> list[Impl]:
     impls: list[Impl] = []
-    for name in names:
-        try:
-            if name == "warp":
-                impls.append(WarpImpl(cores))
-            elif name == "numpy":
-                impls.append(NumpyImpl())
-            elif name in ("torch-eager", "torch-compile"):
-                impls.append(TorchImpl(compiled=name == "torch-compile", cores=cores))
-            elif name == "jax":
-                impls.append(JaxImpl(cores))
-        except ImportError as exc:
-            notes.append(f"{name}: skipped ({exc})")
+    for name in names:  # a peer that does not import is an error (drop it with --impls), not a skip
+        if name == "warp":
+            impls.append(WarpImpl(cores))
+        elif name == "numpy":
+            impls.append(NumpyImpl())
+        elif name in ("torch-eager", "torch-compile"):
+            impls.append(TorchImpl(compiled=name == "torch-compile", cores=cores))
+        elif name == "jax":
+            impls.append(JaxImpl(cores))
+        else:
+            raise ValueError(f"unknown implementation {name!r}; known: {', '.join(_PACKAGES)}")
     return impls
 
 
@@ -460,6 +463,16 @@ def _table(result: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+# the distributions each implementation's timings depend on (checked against constraints.txt)
+_PACKAGES = {
+    "warp": ("warp-lang", "numpy"),
+    "numpy": ("numpy",),
+    "torch-eager": ("torch",),
+    "torch-compile": ("torch",),
+    "jax": ("jax", "jaxlib"),
+}
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--json", required=True, help="output JSON path")
@@ -471,10 +484,18 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--cores", default=None, help="comma list of core counts (default 1, or 1,2 without --quick)"
     )
+    parser.add_argument(
+        "--any-versions", action="store_true", help="time peers that are not at their constraints.txt pins"
+    )
     args = parser.parse_args(argv)
     names = [s for s in args.impls.split(",") if s and not (args.no_compile and s == "torch-compile")]
     if names[0] != "warp":
         names = ["warp"] + [s for s in names if s != "warp"]
+    packages = sorted({p for impl in names for p in _PACKAGES.get(impl, ())})
+    if args.any_versions:
+        versions = {p: installed_version(p) for p in packages}
+    else:
+        versions = require_constrained(packages)
     cores = [int(c) for c in (args.cores or ("1" if args.quick else "1,2")).split(",")]
     if len(cores) == 1:
         result = run(args.quick, names, cores=cores[0])
@@ -491,8 +512,10 @@ def main(argv: list[str] | None = None) -> int:
             for key in ("rows", "train", "notes"):
                 result[key] += part[key]
             result["latency"] = result["latency"] or part["latency"]
+    result["environment"] = {"cpu": cpu_model(), "versions": versions}
     with open(args.json, "w") as fh:
         json.dump(result, fh, indent=1)
+    print(f"CPU: {cpu_model()}; " + ", ".join(f"{k} {v}" for k, v in versions.items()))
     print(_table(result))
     return 0
 

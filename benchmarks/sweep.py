@@ -35,9 +35,11 @@ def main(argv=None) -> dict:
     parser.add_argument("--json", default=None)
     args = parser.parse_args(argv)
 
-    import ray
-
+    from experiments import ray_engine
+    from experiments.cli import configure_process
     from experiments.sweep import load_sweep_config, run_sweep
+
+    configure_process()
 
     tmp = Path(tempfile.mkdtemp(prefix="bench-sweep-"))
     cfg_path = tmp / "sweep.toml"
@@ -54,7 +56,7 @@ def main(argv=None) -> dict:
     t0 = time.perf_counter()
     remote = run_sweep(cfg, tmp / "ray", engine="ray", workers=2)
     t_ray = time.perf_counter() - t0
-    ray.shutdown()
+    ray_engine.shutdown()
     same = {r["task_id"]: r["metrics"] for r in local.records} == {
         r["task_id"]: r["metrics"] for r in remote.records
     }

@@ -14,6 +14,8 @@ def register(sub) -> None:
     mp.add_argument("--datasets", default=None, help="comma-separated subset: character,uniform")
     mp.add_argument("--no-progress", action="store_true")
     mp.add_argument("--resume", action="store_true", help="reuse/continue the checkpoints in OUT")
+    mp.add_argument("--overwrite", action="store_true", help="replace the run in OUT (default: refuse)")
+    mp.add_argument("--force", action="store_true", help="allow --seeds above the stated limit")
     mp.add_argument("--workers", type=int, default=1, help="train the models in this many processes")
     mp.set_defaults(func=_model_prediction)
 
@@ -27,34 +29,63 @@ def register(sub) -> None:
     everything.add_argument("--engine", choices=("local", "ray"), default="local")
     everything.add_argument("--workers", type=int, default=2, help="Ray workers for a local instance")
     everything.add_argument("--address", default=None, help="join a running Ray cluster")
+    everything.add_argument(
+        "--overwrite", action="store_true", help="rerun every experiment (default: skip those done in OUT)"
+    )
     everything.set_defaults(func=_all)
 
 
 def _model_prediction(args) -> int:
+    from experiments import cli_checks as C
     from experiments.model_prediction import DATASETS, MODELS, run
+    from experiments.progress import bar_report
     from learners.errors import ConfigError
 
-    models = tuple(args.models.split(",")) if args.models else MODELS
-    datasets = tuple(args.datasets.split(",")) if args.datasets else DATASETS
+    models = tuple(args.models.split(",")) if args.models is not None else MODELS
+    datasets = tuple(args.datasets.split(",")) if args.datasets is not None else DATASETS
     bad = [m for m in models if m not in MODELS] + [d for d in datasets if d not in DATASETS]
-    if bad:
-        raise ConfigError(f"unknown model/data set name(s): {', '.join(bad)}")
-    run(
-        args.out,
-        quick=args.quick,
-        seeds=args.seeds,
-        models=models,
-        datasets=datasets,
-        progress=not args.no_progress,
-        resume=args.resume,
-        workers=args.workers,
+    if bad or not models or not datasets:
+        raise ConfigError(
+            f"unknown or empty model/data set name(s): {', '.join(map(repr, bad)) or 'none given'}; "
+            f"models: {', '.join(MODELS)}; data sets: {', '.join(DATASETS)}"
+        )
+    C.check_int("--seeds", args.seeds, minimum=1, limit="seeds", force=args.force)
+    C.check_int("--workers", args.workers, minimum=1, maximum=64)
+    markers = ("checkpoints", "metrics.json", "report.md")  # --resume continues from the checkpoints
+    folder = C.locked_run_folder(
+        "--out", args.out, markers=markers, resume=args.resume, overwrite=args.overwrite
     )
+    with folder as out, bar_report("model-prediction", disable=args.no_progress) as (report, log):
+        run(
+            out,
+            quick=args.quick,
+            seeds=args.seeds,
+            models=models,
+            datasets=datasets,
+            progress=not args.no_progress,
+            resume=args.resume,
+            workers=args.workers,
+            report=report,
+            log=log,
+        )
     return 0
 
 
 def _all(args) -> int:
+    from experiments import cli_checks as C
     from experiments.reproduce_all import run_all
+    from sim.outputs import RunLock
 
-    run_all(args.out, quick=args.quick, engine=args.engine, workers=args.workers, address=args.address)
-    print(f"report: {args.out}/report.md")
+    C.check_int("--workers", args.workers, minimum=1, maximum=64)
+    out = C.check_output_dir("--out", args.out)
+    with RunLock(out):  # experiments already done in OUT are skipped (their done.json), not replaced
+        run_all(
+            out,
+            quick=args.quick,
+            engine=args.engine,
+            workers=args.workers,
+            address=args.address,
+            overwrite=args.overwrite,
+        )
+    print(f"report: {out}/report.md")
     return 0

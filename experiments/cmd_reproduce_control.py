@@ -4,9 +4,14 @@ Wiring: ``experiments/cmd_reproduce.py`` calls ``register_control(rsub)`` with i
 sub-parsers (one line at the end of its ``register``)::
 
     from experiments.cmd_reproduce_control import register_control; register_control(rsub)
+
+Both refuse an ``--out`` that already holds a run (``metrics.json``) unless ``--overwrite``, and hold
+the run folder's lock while they write it (:func:`experiments.cli_checks.locked_run_folder`).
 """
 
 from __future__ import annotations
+
+RUN_MARKERS = ("metrics.json", "report.md")  # files that make a folder a finished experiment run
 
 
 def register_control(rsub) -> None:
@@ -20,6 +25,8 @@ def register_control(rsub) -> None:
     ec.add_argument("--seeds", type=int, default=None, help="evaluation seeds (default: 5 quick, 10 full)")
     ec.add_argument("--systems", default=None, help="comma-separated subset: furuta,cartpole")
     ec.add_argument("--no-progress", action="store_true")
+    ec.add_argument("--overwrite", action="store_true", help="replace the run in OUT (default: refuse)")
+    ec.add_argument("--force", action="store_true", help="allow --seeds above the stated limit")
     ec.set_defaults(func=_energy_control)
     idc = rsub.add_parser(
         "inverse-dynamics-control",
@@ -37,22 +44,43 @@ def register_control(rsub) -> None:
         "encoders behind compliant cables)",
     )
     idc.add_argument("--no-progress", action="store_true")
+    idc.add_argument("--overwrite", action="store_true", help="replace the run in OUT (default: refuse)")
+    idc.add_argument("--force", action="store_true", help="allow --seeds above the stated limit")
     idc.set_defaults(func=_inverse_dynamics_control)
+
+
+def _run_folder(args):
+    """Check ``--seeds``; the run folder ``--out``, locked while the experiment writes it (refused if
+    it holds a run, unless ``--overwrite``)."""
+    from experiments import cli_checks as C
+
+    C.check_int("--seeds", args.seeds, minimum=1, limit="seeds", force=getattr(args, "force", False))
+    overwrite = getattr(args, "overwrite", False)
+    return C.locked_run_folder("--out", args.out, markers=RUN_MARKERS, overwrite=overwrite, can_resume=False)
 
 
 def _energy_control(args) -> int:
     from experiments.energy_control import SYSTEMS, run
     from learners.errors import ConfigError
 
-    systems = tuple(args.systems.split(",")) if args.systems else SYSTEMS
+    systems = tuple(args.systems.split(",")) if args.systems is not None else SYSTEMS
     bad = [s for s in systems if s not in SYSTEMS]
     if bad:
         raise ConfigError(
-            f"unknown system(s) for energy control: {', '.join(bad)}; known: {', '.join(SYSTEMS)}"
+            f"--systems: unknown system(s) for energy control: {', '.join(map(repr, bad))}; "
+            f"known: {', '.join(SYSTEMS)}"
         )
-    if args.seeds is not None and args.seeds < 1:
-        raise ConfigError("--seeds must be >= 1")
-    run(args.out, quick=args.quick, seeds=args.seeds, systems=systems, progress=not args.no_progress)
+    from experiments.progress import bar_report
+
+    with _run_folder(args) as out, bar_report("energy-control", disable=args.no_progress) as (report, _):
+        run(
+            out,
+            quick=args.quick,
+            seeds=args.seeds,
+            systems=systems,
+            progress=not args.no_progress,
+            report=report,
+        )
     return 0
 
 
@@ -60,11 +88,21 @@ def _inverse_dynamics_control(args) -> int:
     from experiments.inverse_dynamics_control import VIOLATIONS, run
     from learners.errors import ConfigError
 
-    variants = tuple(args.violation.split(",")) if args.violation else None
+    variants = tuple(args.violation.split(",")) if args.violation is not None else None
     bad = [v for v in variants or () if v not in VIOLATIONS]
     if bad:
-        raise ConfigError(f"unknown violation(s): {', '.join(bad)}; known: {', '.join(VIOLATIONS)}")
-    if args.seeds is not None and args.seeds < 1:
-        raise ConfigError("--seeds must be >= 1")
-    run(args.out, quick=args.quick, seeds=args.seeds, violations=variants, progress=not args.no_progress)
+        raise ConfigError(
+            f"--violation: unknown violation(s) {', '.join(map(repr, bad))}; known: {', '.join(VIOLATIONS)}"
+        )
+    from experiments.progress import bar_report
+
+    with _run_folder(args) as out, bar_report("id-control", disable=args.no_progress) as (report, _):
+        run(
+            out,
+            quick=args.quick,
+            seeds=args.seeds,
+            violations=variants,
+            progress=not args.no_progress,
+            report=report,
+        )
     return 0

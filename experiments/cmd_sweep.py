@@ -17,13 +17,22 @@ def register(sub) -> None:
     p.set_defaults(func=_sweep)
 
 
+MAX_WORKERS = 256  # Ray workers of a local instance
+
+
 def _sweep(args) -> int:
+    from experiments import cli_checks as C
     from experiments.sweep import SweepTaskError, load_sweep_config, run_sweep
     from experiments.sweep_report import write_report
+    from sim.outputs import RunLock
+
+    C.check_int("--workers", args.workers, minimum=1, maximum=MAX_WORKERS)
+    out = C.check_output_dir("--out", args.out)  # a sweep folder is resumed: its done tasks are skipped
 
     cfg = load_sweep_config(args.config)
-    outcome = run_sweep(cfg, args.out, engine=args.engine, workers=args.workers, address=args.address)
-    results, report = write_report(args.out, outcome.records, outcome.failed, cfg.name)
+    with RunLock(out):  # one sweep writes a folder at a time (a second one gets RunLockedError)
+        outcome = run_sweep(cfg, out, engine=args.engine, workers=args.workers, address=args.address)
+        results, report = write_report(out, outcome.records, outcome.failed, cfg.name)
     if outcome.ran == 0 and not outcome.failed:
         print(f"all {outcome.skipped} tasks were already done; nothing to run")
     summary = {

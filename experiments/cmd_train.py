@@ -8,18 +8,25 @@ validate/evaluate on the test samples.
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
 import numpy as np
 
 VECTOR_KEYS = ("q", "qd", "qdd", "tau", "m", "c", "g", "p", "pdot")
 
 
+DEFAULT_UNIFORM_SAMPLES = 100_000  # --dataset uniform
+RUN_MARKERS = ("model.ckpt", "train_summary.json")  # files that make a folder a training run
+MAX_ROLLOUT_SUBSTEPS = 1000
+
+
 def _add_data_args(p) -> None:
     g = p.add_mutually_exclusive_group(required=True)
     g.add_argument("--data", help="data set .npz (with its JSON sidecar)")
     g.add_argument("--dataset", choices=("character", "uniform"), help="built-in pendulum2 set")
-    p.add_argument("--samples", type=int, default=100_000, help="--dataset uniform: samples")
+    p.add_argument(
+        "--samples", type=int, default=None, help=f"--dataset uniform: samples ({DEFAULT_UNIFORM_SAMPLES})"
+    )
+    p.add_argument("--force", action="store_true", help="allow sizes above the stated limits")
 
 
 def register(sub) -> None:
@@ -55,6 +62,7 @@ def register(sub) -> None:
     tr.add_argument("--dtype", default=None, choices=("float32", "float64"))
     tr.add_argument("--out", required=True, help="run folder (checkpoint: OUT/model.ckpt)")
     tr.add_argument("--resume", action="store_true", help="continue from OUT/model.ckpt")
+    tr.add_argument("--overwrite", action="store_true", help="replace the run in OUT (default: refuse)")
     tr.add_argument("--no-progress", action="store_true")
     tr.set_defaults(func=_train)
 
@@ -67,17 +75,29 @@ def register(sub) -> None:
     ro = sub.add_parser("rollout", help="roll a checkpoint out on test trajectories; VPT per seed")
     ro.add_argument("checkpoint")
     ro.add_argument("--dataset", choices=("character", "uniform"), default="uniform")
-    ro.add_argument("--substeps", type=int, default=4)
+    ro.add_argument("--substeps", type=int, default=4, help="RK4 steps per sample")
     ro.add_argument("--out", help="write q, qd, truth and VPT to this .npz")
     ro.set_defaults(func=_rollout)
 
 
-def load_arrays(args) -> tuple[dict, dict | None, str]:
-    """(train, test or None, system name) from the CLI data arguments."""
+def _check_data_args(args) -> None:
+    """``--samples`` (only with ``--dataset uniform``, within its limit)."""
+    from experiments import cli_checks as C
+
+    if args.samples is not None and args.dataset != "uniform":
+        from sim.errors import ArgumentError
+
+        raise ArgumentError("--samples applies to --dataset uniform only")
+    C.check_int("--samples", args.samples, minimum=1, limit="samples", force=args.force)
+
+
+def load_arrays(args, ds=None) -> tuple[dict, dict | None, str]:
+    """(train, test or None, system name) from the CLI data arguments (``ds``: the set of ``--data``
+    when the caller loaded it already)."""
     if getattr(args, "data", None):
         from sim.datasets import load_dataset
 
-        ds = load_dataset(args.data)
+        ds = ds if ds is not None else load_dataset(args.data)
         arrays, system = ds.arrays, ds.meta.get("system", "pendulum2")
     else:
         import sim
@@ -92,7 +112,8 @@ def load_arrays(args) -> tuple[dict, dict | None, str]:
         else:
             from experiments.model_prediction import UNIFORM_QDD_LIMITS
 
-            arrays = generators.uniform(sysm, args.samples, seed=0, qdd_limits=UNIFORM_QDD_LIMITS).arrays
+            n = args.samples if args.samples is not None else DEFAULT_UNIFORM_SAMPLES
+            arrays = generators.uniform(sysm, n, seed=0, qdd_limits=UNIFORM_QDD_LIMITS).arrays
     vec = {k: np.asarray(arrays[k]) for k in VECTOR_KEYS if k in arrays}
     if "test" in arrays and np.asarray(arrays["test"]).any() and not np.asarray(arrays["test"]).all():
         t = np.asarray(arrays["test"]).astype(bool)
@@ -100,10 +121,50 @@ def load_arrays(args) -> tuple[dict, dict | None, str]:
     return vec, None, system
 
 
-def _train(args) -> int:
-    from learners.training import Trainer, make_config
+def _check_train_args(args) -> None:
+    """The size options (``--force`` past their limits) and ``--epochs >= 1``; every other value is
+    checked by :class:`learners.training.TrainConfig`."""
+    from experiments import cli_checks as C
 
-    train, test, system = load_arrays(args)
+    _check_data_args(args)
+    C.check_int("--seeds", args.seeds, minimum=1, limit="seeds", force=args.force)
+    C.check_int("--epochs", args.epochs, minimum=1, limit="epochs", force=args.force)
+    C.check_int("--width", args.width, minimum=1, limit="width", force=args.force)
+    C.check_int("--depth", args.depth, minimum=1, limit="depth", force=args.force)
+
+
+def _checkpoint_bytes(trainer) -> int:
+    """Estimated checkpoint size: weights and Adam's two moments, the loss history, a margin."""
+    params = sum(p.numel() * p.element_size() for p in trainer.model.parameters())
+    return 3 * params + 32 * trainer.cfg.epochs * trainer.model.S + (1 << 16)
+
+
+def _train(args) -> int:
+    from experiments import cli_checks as C
+    from learners.errors import DatasetMismatchError
+    from learners.training import Trainer, make_config
+    from sim import load_system
+    from sim.errors import ArgumentError
+    from sim.outputs import write_text_atomic
+
+    _check_train_args(args)
+    C.check_system("--system", args.system)
+    folder = dict(markers=RUN_MARKERS, resume=args.resume, overwrite=args.overwrite)
+    out = C.check_run_folder("--out", args.out, **folder)
+    ds = None
+    if args.data:
+        from sim.datasets import load_dataset
+
+        ds = load_dataset(args.data)
+    data_system = ds.meta["system"] if ds is not None else "pendulum2"
+    sysname = args.system or data_system
+    if args.system is not None:
+        system = load_system(args.system)  # a known name or a loadable robot file
+        n_data = ds.n_dof if ds is not None else 2
+        if system.n_dof != n_data:
+            raise DatasetMismatchError(
+                f"--system {args.system} has {system.n_dof} DoF, the data set ({data_system}) has {n_data}"
+            )
     over = dict(
         model=args.model,
         epochs=args.epochs,
@@ -127,53 +188,87 @@ def _train(args) -> int:
         activation=args.activation,
         loss=args.loss,
         dtype=args.dtype,
-        seeds=list(range(args.seeds)) if args.seeds else None,
+        seeds=list(range(args.seeds)) if args.seeds is not None else None,
     )
     if args.no_progress:
         over["progress"] = False
-    sysname = args.system or system
     if sysname == "pendulum2":
         over.setdefault("continuous", [True, True])
-    cfg = make_config(sysname, args.config, **over)
-    out = Path(args.out)
-    trainer = Trainer(cfg, train, test, checkpoint_path=out / "model.ckpt")
-    if args.resume:
-        trainer.resume()
-    hist = trainer.run()
-    summary = {
-        "checkpoint": str(out / "model.ckpt"),
-        "epochs": hist["epochs_done"],
-        "final_train_loss_per_seed": hist["train_loss"][-1] if hist["train_loss"] else None,
-        "val_loss": hist["val_loss"][-1] if hist["val_loss"] else None,
-    }
-    (out / "train_summary.json").write_text(json.dumps(summary, indent=1))
+    cfg = make_config(sysname, args.config, **over)  # checks every hyper-parameter
+    if cfg.model != "sysid" and cfg.epochs < 1 and cfg.refine_iters < 1:
+        raise ArgumentError(f"epochs must be >= 1 (or refine_iters >= 1), the config gives {cfg.epochs}")
+    train, test, _ = load_arrays(args, ds)
+    with C.locked_run_folder("--out", out, **folder):
+        trainer = Trainer(cfg, train, test, checkpoint_path=out / "model.ckpt")
+        if args.resume:
+            trainer.resume()
+        C.require_free_space(out, 2 * _checkpoint_bytes(trainer), "--out")
+        hist = trainer.run()
+        summary = {
+            "checkpoint": str(out / "model.ckpt"),
+            "epochs": hist["epochs_done"],
+            "final_train_loss_per_seed": hist["train_loss"][-1] if hist["train_loss"] else None,
+            "val_loss": hist["val_loss"][-1] if hist["val_loss"] else None,
+        }
+        write_text_atomic(out / "train_summary.json", json.dumps(summary, indent=1))
     print(json.dumps(summary))
     return 0
 
 
+def _check_compatible(ck: dict, n_dof: int, system: str, checkpoint: str) -> None:
+    """A checkpoint evaluated on data of its own number of DoF (DatasetMismatchError otherwise)."""
+    from learners.errors import DatasetMismatchError
+
+    ck_n = int(ck.get("n_dof", -1))
+    if ck_n != n_dof:
+        ck_sys = ck.get("config", {}).get("system", "?")
+        raise DatasetMismatchError(
+            f"checkpoint {checkpoint} is a {ck_n}-DoF model ({ck_sys}); "
+            f"the data set has {n_dof} DoF ({system})"
+        )
+
+
 def _evaluate(args) -> int:
+    from experiments import cli_checks as C
     from learners.metrics import inverse_metrics, summarize
     from learners.training import load_trained
+    from sim.outputs import write_text_atomic
 
-    model, _ = load_trained(args.checkpoint)
-    train, test, _ = load_arrays(args)
+    _check_data_args(args)
+    C.check_output_file("--out", args.out)
+    C.check_not_same_file("checkpoint", args.checkpoint, "--out", args.out)
+    model, ck = load_trained(args.checkpoint)
+    train, test, system = load_arrays(args)
+    _check_compatible(ck, train["q"].shape[1], system, args.checkpoint)
     res = inverse_metrics(model, test if test is not None else train)
     res.pop("_pred")
     out = {k: summarize(v) for k, v in res.items()}
     text = json.dumps(out, indent=1)
     if args.out:
-        Path(args.out).write_text(text)
+        write_text_atomic(args.out, text)
     print(text)
     return 0
 
 
 def _rollout(args) -> int:
     import sim
+    from experiments import cli_checks as C
     from experiments.model_prediction import _stack_traj, load_data, quick_preset, truth_rollout
     from learners.metrics import rollout, summarize, valid_prediction_time
     from learners.training import load_trained
+    from sim.outputs import atomic_write
 
-    model, _ = load_trained(args.checkpoint)
+    C.check_int("--substeps", args.substeps, minimum=1, maximum=MAX_ROLLOUT_SUBSTEPS)
+    C.check_output_file("--out", args.out, suffix=".npz")
+    model, ck = load_trained(args.checkpoint)
+    _check_compatible(ck, 2, "pendulum2 test trajectories", args.checkpoint)
+    if ck["config"].get("system") != "pendulum2":
+        from learners.errors import DatasetMismatchError
+
+        raise DatasetMismatchError(
+            f"rollout runs the pendulum2 test trajectories; checkpoint {args.checkpoint} is a model of "
+            f"{ck['config'].get('system')}"
+        )
     system = sim.load_system("pendulum2", damping=False)
     preset = quick_preset()
     preset.uniform_samples = preset.uniform_test_samples = 10
@@ -185,5 +280,6 @@ def _rollout(args) -> int:
     vpt = valid_prediction_time(ro["q"], truth["q"], d["dt"], "paper", valid=ro["valid"])
     print(json.dumps({"vpt_s": summarize(vpt.mean(1)), "per_trajectory_seed_mean": vpt.mean(0).tolist()}))
     if args.out:
-        np.savez(args.out, q=ro["q"], qd=ro["qd"], q_true=truth["q"], qd_true=truth["qd"], vpt=vpt)
+        with atomic_write(args.out) as f:
+            np.savez(f, q=ro["q"], qd=ro["qd"], q_true=truth["q"], qd_true=truth["qd"], vpt=vpt)
     return 0

@@ -4,8 +4,16 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+from sim.outputs import save_figure_atomic
+
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
+
+FIGURE_DPI = 110
 
 PAPER_ENERGY = {
     "furuta": {
@@ -41,52 +49,52 @@ def _yes(x) -> str:
     return "–" if x is None else ("yes" if x else "no")
 
 
-def _plt():
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
-
-
 # ---------------------------------------------------------------------------------------------- energy
 
 
-def energy_figures(out: Path, traces: dict, metrics: dict) -> list[str]:
-    """``phase_portrait_<system>.png``: pendulum angle vs velocity per model, dashed E* orbit."""
-    from sim import load_system
+def phase_portrait_figure(name: str, per_model: dict, metrics: dict) -> Figure:
+    """Pendulum angle (mod 2 pi) vs velocity of each model's trace (``per_model[m]``: ``{"q", "qd"}``
+    arrays ``[K, 2]``, or None: no trace), over the dashed orbit of the upright energy E* (the swing-up's
+    target: V(pi) - V(0), with the arm at rest); panel titles give the swing-ups of ``metrics``."""
+    from matplotlib.figure import Figure
 
-    plt = _plt()
+    from sim import analytic_model
+
+    analytic = analytic_model(name)
+    models = [m for m in ("analytic", "sysid", "delan") if m in per_model]
+    fig = Figure(figsize=(4.2 * len(models), 3.6))
+    axes = fig.subplots(1, len(models), squeeze=False)
+    a = np.linspace(0.0, 2 * math.pi, 721)
+    q = np.stack([np.zeros_like(a), a], -1)
+    _, V = analytic.energy(q, np.zeros_like(q))
+    _, v0 = analytic.energy(np.zeros((1, 2)), np.zeros((1, 2)))
+    e_ref = float(V.max() - v0[0])
+    d = float(analytic.mass_matrix(np.zeros((1, 2)))[0, 1, 1])
+    w = np.sqrt(np.maximum(2.0 * (e_ref - (V - v0[0])) / d, 0.0))
+    for ax, m in zip(axes[0], models, strict=True):
+        tr = per_model[m]
+        if tr is not None:
+            ang = np.mod(tr["q"][:, 1], 2 * math.pi)
+            ax.scatter(ang, tr["qd"][:, 1], s=0.4, c=np.arange(len(ang)) * 2e-3, cmap="viridis")
+        ax.plot(a, w, "k--", lw=1.0, label="E*")
+        ax.plot(a, -w, "k--", lw=1.0)
+        res = metrics["systems"][name]["models"][m]
+        ax.set_title(f"{name} / {m}: {res['successes']}/{res['seeds']} swing-ups", fontsize=9)
+        ax.set_xlabel("pendulum angle (rad, upright = pi)")
+        ax.set_xlim(0, 2 * math.pi)
+    axes[0][0].set_ylabel("pendulum velocity (rad/s)")
+    axes[0][0].legend(loc="upper right", fontsize=8)
+    fig.tight_layout()
+    return fig
+
+
+def energy_figures(out: Path, traces: dict, metrics: dict) -> list[str]:
+    """``phase_portrait_<system>.png`` (:func:`phase_portrait_figure` at :data:`FIGURE_DPI`) per system
+    of ``traces`` (``{system: {model: trace or None}}``); returns the file names."""
     files = []
     for name, per_model in traces.items():
-        analytic = load_system(name).analytic()
-        models = [m for m in ("analytic", "sysid", "delan") if m in per_model]
-        fig, axes = plt.subplots(1, len(models), figsize=(4.2 * len(models), 3.6), squeeze=False)
-        a = np.linspace(0.0, 2 * math.pi, 721)
-        q = np.stack([np.zeros_like(a), a], -1)
-        _, V = analytic.energy(q, np.zeros_like(q))
-        _, v0 = analytic.energy(np.zeros((1, 2)), np.zeros((1, 2)))
-        e_ref = float(V.max() - v0[0])
-        d = float(analytic.mass_matrix(np.zeros((1, 2)))[0, 1, 1])
-        w = np.sqrt(np.maximum(2.0 * (e_ref - (V - v0[0])) / d, 0.0))
-        for ax, m in zip(axes[0], models, strict=True):
-            tr = per_model[m]
-            if tr is not None:
-                ang = np.mod(tr["q"][:, 1], 2 * math.pi)
-                ax.scatter(ang, tr["qd"][:, 1], s=0.4, c=np.arange(len(ang)) * 2e-3, cmap="viridis")
-            ax.plot(a, w, "k--", lw=1.0, label="E*")
-            ax.plot(a, -w, "k--", lw=1.0)
-            res = metrics["systems"][name]["models"][m]
-            ax.set_title(f"{name} / {m}: {res['successes']}/{res['seeds']} swing-ups", fontsize=9)
-            ax.set_xlabel("pendulum angle (rad, upright = pi)")
-            ax.set_xlim(0, 2 * math.pi)
-        axes[0][0].set_ylabel("pendulum velocity (rad/s)")
-        axes[0][0].legend(loc="upper right", fontsize=8)
-        fig.tight_layout()
         path = out / f"phase_portrait_{name}.png"
-        fig.savefig(path, dpi=110)
-        plt.close(fig)
+        save_figure_atomic(phase_portrait_figure(name, per_model, metrics), path, FIGURE_DPI)
         files.append(path.name)
     return files
 
@@ -188,11 +196,14 @@ def _flat(d: dict, prefix: str = ""):
 # ---------------------------------------------------------------------------------------------- ID control
 
 
-def id_figure(out: Path, metrics: dict) -> str:
-    """``tracking_mse.png``: tracking MSE vs velocity scale per model, one panel per variant."""
-    plt = _plt()
+def tracking_figure(metrics: dict) -> Figure:
+    """Tracking MSE (mean ± std over seeds) vs velocity scale per model, one panel per variant: the
+    joint-side MSE on the rigid plant, the motor-side MSE (what the controller sees) under a violation."""
+    from matplotlib.figure import Figure
+
     variants = list(metrics["variants"])
-    fig, axes = plt.subplots(1, len(variants), figsize=(5.0 * len(variants), 3.8), squeeze=False)
+    fig = Figure(figsize=(5.0 * len(variants), 3.8))
+    axes = fig.subplots(1, len(variants), squeeze=False)
     for ax, var in zip(axes[0], variants, strict=True):
         tr = metrics["variants"][var]["tracking"]
         key = "mse_joint" if var == "none" else "mse_motor"
@@ -209,9 +220,13 @@ def id_figure(out: Path, metrics: dict) -> str:
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
     fig.tight_layout()
+    return fig
+
+
+def id_figure(out: Path, metrics: dict) -> str:
+    """``tracking_mse.png``: :func:`tracking_figure` at :data:`FIGURE_DPI`; returns the file name."""
     path = out / "tracking_mse.png"
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_figure_atomic(tracking_figure(metrics), path, FIGURE_DPI)
     return path.name
 
 

@@ -9,9 +9,11 @@
    ``chunk_s`` recordings until ``collect_s`` seconds are recorded (MCAP, one file per chunk);
 2. **pipeline**: each recording -> zero-phase low-pass -> finite differences
    (:func:`hil_emulator.pipeline.mcap_to_dataset`); the last chunk is held out as a test set;
-3. **train** system identification (:class:`experiments.control_models.Q2SysId`, least squares with
-   viscous + Coulomb friction) and DeLaN (:class:`experiments.control_models.FrictionDelan`,
-   structured Lagrangian with learned friction, S seeds stacked);
+3. **train** system identification (:func:`experiments.control_models.fit_sysid`: least squares on
+   the kinematic tree's regressor with viscous + Coulomb friction, ridge toward the nominal
+   parameters) and DeLaN (:func:`experiments.control_models.train_delan`: the
+   structured Lagrangian with learned friction and a torque scale, S seeds stacked); the controllers
+   run each seed's ``dynamics(k)`` view (the Warp control call);
 4. **swing up** with the analytic, sysid and DeLaN models on the emulator for ``seeds`` hardware
    seeds (encoder noise stream and initial pendulum angle differ per seed; DeLaN seed k uses the
    trained seed k mod S); the FF-NN is reported as not applicable (no energy: its construction of
@@ -31,7 +33,11 @@ from pathlib import Path
 
 import numpy as np
 
-from experiments.control_models import NumpyDelan, Q2SysId, tau_nmse, train_delan
+from experiments.control_models import fit_sysid, train_delan
+from experiments.progress import Report, Steps, no_report
+from hil_emulator.errors import EnergyNotAvailableError, HilConfigError, McapSchemaError
+from learners.metrics import PASSIVE_VAR_FLOOR, tau_nmse
+from sim.outputs import write_text_atomic
 
 SYSTEMS = ("furuta", "cartpole")
 MODELS = ("analytic", "sysid", "delan", "ffnn")
@@ -40,6 +46,7 @@ CONTINUOUS = (False, True)  # the pendulum joint gets sin/cos features
 # on how loaded the (shared) machine is, not on the model; deadline misses are reported either way.
 DEADLINE_POLICY = "log"
 TEST_FRACTION = 0.2  # held-out tail of the recorded data (model-fit metrics only)
+STEP_COSTS = {"collect": 1.0, "train": 2.0, "swing-ups": 2.0}  # relative progress per system (quick preset)
 
 
 @dataclass
@@ -105,8 +112,13 @@ class CollectController:
     def __init__(self, inner, balance_s: float = 2.0, release_s: float = 2.0, excite: float = 0.2, seed=0):
         self.inner = inner
         self.model = inner.model
-        self.balance_s, self.release_s, self.excite = balance_s, release_s, excite
-        self.rng = np.random.default_rng(seed)
+        self.balance_s, self.release_s, self.excite, self.seed = balance_s, release_s, excite, seed
+        self.reset()
+
+    def reset(self) -> None:
+        """Back to the first swing-up (the :class:`hil_emulator.protocol.Controller` protocol)."""
+        self.inner.reset()
+        self.rng = np.random.default_rng(self.seed)
         self.phase = "swing"
         self.t_bal: float | None = None
         self.t_rel = 0.0
@@ -132,13 +144,20 @@ class CollectController:
         g = self.inner.gains
         if t - self.t_draw >= 0.1:
             self.a_rand, self.t_draw = float(self.rng.uniform(-1, 1)) * self.excite * g.a_max, t
-        qd = self.inner.filter.v
+        qd = self.inner.filter.state.v
         a = -RELEASE_KP * q[0] - RELEASE_KD * qd[0] + self.a_rand
         a = max(-g.a_max, min(g.a_max, a))
         h00 = float(self.model.mass_matrix(q[None])[0, 0, 0])
         tau_a = h00 * a
-        gu, gv = self.inner.actuator._g
-        return np.array([(tau_a + gv * qd[0]) / gu]), np.array([tau_a, 0.0])
+        motor = self.inner.motor
+        return np.array([(tau_a + motor.g_v * qd[0]) / motor.g_u]), np.array([tau_a, 0.0])
+
+
+def _plant(system):
+    """The emulator's plant: the robot's float64 rigid-body model (:mod:`sim.rigid_body`)."""
+    from sim.rigid_body import rigid_body_model
+
+    return rigid_body_model(system)
 
 
 def collect(system, preset: EnergyPreset, data_dir: Path, seed: int = 0) -> tuple[dict, dict, dict]:
@@ -173,7 +192,15 @@ def collect(system, preset: EnergyPreset, data_dir: Path, seed: int = 0) -> tupl
             }
         }
         with McapLogWriter(path, metadata=meta) as writer:
-            res = run_episode(system, ctl, hw, dur, writer=writer, deadline_policy=DEADLINE_POLICY)
+            res = run_episode(
+                system,
+                ctl,
+                hw,
+                dur,
+                plant_model=_plant(system),
+                writer=writer,
+                deadline_policy=DEADLINE_POLICY,
+            )
         info["recorded_s"] += res.duration_s
         info["releases"] += ctl.releases
         info["safety_stops"] += res.stop_reason is not None
@@ -188,7 +215,7 @@ def collect(system, preset: EnergyPreset, data_dir: Path, seed: int = 0) -> tupl
         k += 1
         try:
             arrays, _ = mcap_to_dataset(path)
-        except Exception as exc:  # a chunk cut short by a safety stop may be too short to filter
+        except McapSchemaError as exc:  # a chunk cut short by a safety stop: too few samples to filter
             info["chunks"][-1]["skipped"] = str(exc)
             continue
         parts.append(arrays)
@@ -215,9 +242,17 @@ def swing_up_episode(system, model, preset: EnergyPreset, seed: int) -> dict:
     q0 = np.array([0.0, float(rng.normal(0.0, 0.05))])
     try:
         ctl = make_controller("energy", model, hw, system.name)
-    except Exception as exc:  # energy not available / LQR failed: a result, not a crash
+    except (EnergyNotAvailableError, HilConfigError) as exc:  # no energy / LQR failed: a result
         return {"swing_up": False, "error": f"{type(exc).__name__}: {exc}"}
-    res = run_episode(system, ctl, hw, preset.eval_s[system.name], q0=q0, deadline_policy=DEADLINE_POLICY)
+    res = run_episode(
+        system,
+        ctl,
+        hw,
+        preset.eval_s[system.name],
+        plant_model=_plant(system),
+        q0=q0,
+        deadline_policy=DEADLINE_POLICY,
+    )
     out = res.swing_up()
     out.update(
         {
@@ -285,7 +320,7 @@ def ffnn_not_applicable(system) -> dict:
     ff = build_model("ffnn", 2, [0], width=16, depth=1, continuous=list(CONTINUOUS))
     try:
         make_controller("energy", ff.dynamics(0), default_hardware(system), system.name)
-    except Exception as exc:
+    except EnergyNotAvailableError as exc:
         return {"applicable": False, "reason": f"{type(exc).__name__}: {exc}"}
     return {"applicable": True, "reason": "unexpected: the energy controller accepted the FF-NN"}
 
@@ -297,8 +332,10 @@ def run(
     systems=SYSTEMS,
     progress: bool = True,
     preset: EnergyPreset | None = None,
+    report: Report = no_report,
 ) -> dict:
-    """Run the experiment into ``out_dir``; returns the metrics dict (also written to metrics.json)."""
+    """Run the experiment into ``out_dir``; returns the metrics dict (also written to metrics.json).
+    ``report`` receives the progress (:mod:`experiments.progress`)."""
     import torch
 
     from sim import load_system
@@ -319,14 +356,19 @@ def run(
         if progress:
             print(f"[energy-control {time.perf_counter() - t_start:6.1f}s] {msg}", flush=True)
 
+    steps = Steps(report, {f"{n}: {step}": cost for n in systems for step, cost in STEP_COSTS.items()})
     for name in systems:
         system = load_system(name)
         t0 = time.perf_counter()
+        steps.start(f"{name}: collect")
         train, test, info = collect(system, preset, out / "data", seed=0)
+        steps.finish(f"{name}: collect")
         t_collect = time.perf_counter() - t0
         log(f"{name}: collected {info['recorded_s']:.0f} s ({info['train_samples']} train samples)")
         t0 = time.perf_counter()
-        sysid = Q2SysId.fit(train)
+        steps.start(f"{name}: train")
+        sysid_fit = fit_sysid(name, train)
+        sysid = sysid_fit.dynamics(0)
         sub = {k: v[:: preset.train_stride] for k, v in train.items()}
         delan, hist = train_delan(
             name,
@@ -340,26 +382,30 @@ def run(
             continuous=list(CONTINUOUS),
         )
         t_train = time.perf_counter() - t0
-        delan_np = [NumpyDelan(delan, k) for k in range(preset.model_seeds)]
+        delan_views = [delan.dynamics(k) for k in range(preset.model_seeds)]  # the controllers' Warp path
         log(
             f"{name}: trained sysid + DeLaN x{preset.model_seeds} ({preset.epochs} epochs) in {t_train:.0f} s"
         )
+        steps.finish(f"{name}: train")
+        steps.start(f"{name}: swing-ups")
         analytic = system.analytic()
         fit = {
-            "analytic": {"tau_nmse_test": tau_nmse(analytic, test)},
+            "analytic": {"tau_nmse_test": tau_nmse(analytic, test, PASSIVE_VAR_FLOOR)},
             "sysid": {
-                "tau_nmse_test": tau_nmse(sysid, test),
-                "theta": dict(zip(Q2SysId.names, sysid.theta.tolist(), strict=True)),
+                "tau_nmse_test": tau_nmse(sysid, test, PASSIVE_VAR_FLOOR),
+                "theta": dict(
+                    zip(sysid_fit.description.param_names(), sysid_fit.theta[0].tolist(), strict=True)
+                ),
             },
             "delan": {
-                "tau_nmse_test_per_seed": [tau_nmse(m, test) for m in delan_np],
+                "tau_nmse_test_per_seed": [tau_nmse(m, test, PASSIVE_VAR_FLOOR) for m in delan_views],
                 "final_train_loss_per_seed": hist["train_loss"][-1] if hist["train_loss"] else None,
-                "tau_scale": delan.tau_scale,
+                "tau_scale": float(delan.scale()),
             },
         }
         _, v_true = analytic.energy(np.array([[0.0, 0.0], [0.0, math.pi]]), np.zeros((2, 2)))
         fit["analytic"]["E_up_J"] = float(v_true[1] - v_true[0])
-        for key, m in (("sysid", sysid), ("delan", delan_np[0])):
+        for key, m in (("sysid", sysid), ("delan", delan_views[0])):
             _, v = m.energy(np.array([[0.0, 0.0], [0.0, math.pi]]), np.zeros((2, 2)))
             fit[key]["E_up_J"] = float(v[1] - v[0])
         t0 = time.perf_counter()
@@ -368,7 +414,8 @@ def run(
         for mname in ("analytic", "sysid", "delan"):
             eps = []
             for s in range(preset.seeds):
-                model = {"analytic": analytic, "sysid": sysid}.get(mname) or delan_np[s % preset.model_seeds]
+                fixed = {"analytic": analytic, "sysid": sysid}
+                model = fixed.get(mname) or delan_views[s % preset.model_seeds]
                 eps.append(swing_up_episode(system, model, preset, s))
             results[mname] = _summarise(eps)
             traces[name][mname] = next((e for e in eps if "q" in e), None)
@@ -377,10 +424,11 @@ def run(
         t_eval = time.perf_counter() - t0
         metrics["systems"][name] = {"models": results, "data": info, "fit": fit}
         metrics["systems"][name]["step_latency"] = {
-            "delan": step_latency(system, delan_np[0], preset.latency_steps),
+            "delan": step_latency(system, delan_views[0], preset.latency_steps),
             "analytic": step_latency(system, analytic, preset.latency_steps),
         }
         metrics["timings_s"][name] = {"collect": t_collect, "train": t_train, "evaluate": t_eval}
+        steps.finish(f"{name}: swing-ups")
     lat = [metrics["systems"][n]["models"]["delan"]["latency_p99_us"] for n in metrics["systems"]]
     lat = [x for x in lat if x is not None]
     bench = [metrics["systems"][n]["step_latency"]["delan"] for n in metrics["systems"]]
@@ -391,10 +439,10 @@ def run(
         "deadline_us": 2000.0,
     }
     metrics["timings_s"]["total"] = time.perf_counter() - t_start
-    (out / "metrics.json").write_text(json.dumps(metrics, indent=2, default=float))
+    write_text_atomic(out / "metrics.json", json.dumps(metrics, indent=2, default=float))
     from experiments.control_report import energy_figures, energy_report
 
     energy_figures(out, traces, metrics)
-    (out / "report.md").write_text(energy_report(metrics))
+    write_text_atomic(out / "report.md", energy_report(metrics))
     log(f"done -> {out}")
     return metrics

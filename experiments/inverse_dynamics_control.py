@@ -19,9 +19,11 @@ stretch, :class:`MotorSideLink`; ``K_cable`` per joint in :data:`CABLE_STIFFNESS
 tracking are redone under it; tracking MSE is reported on the motor side (what the robot measures)
 and on the joint side (what the task needs).
 
-The plant is :class:`experiments.control_models.WamFast` (the libbarrett DH / inertia constants of
-:mod:`sim.robots`, equal to the Newton model to float32 precision -- tested -- and ~4x faster at
-B = 1 than either Newton or batched numpy, which makes the emulator run faster than real time).
+The plant is the WAM's float64 rigid-body model (:func:`sim.rigid_body.rigid_body_model`: the kinematic
+tree of its Newton model, validated against Newton in ``tests/test_sim_rigid_body.py``), integrated
+through captured Warp graphs (the emulator runs faster than real time); the same model is the
+``analytic`` controller model. ``sysid`` is :func:`experiments.control_models.fit_sysid` on the tree
+regressor, rows weighted by 1 / std of each joint's torque.
 
 Writes ``metrics.json``, ``report.md``, ``tracking_mse.png``.
 """
@@ -35,8 +37,11 @@ from pathlib import Path
 
 import numpy as np
 
-from experiments.control_models import NumpyDelan, WamFast, tau_nmse, train_delan, train_ffnn
+from experiments.control_models import fit_sysid, train_delan, train_ffnn
+from experiments.progress import Report, Steps, no_report
 from hil_emulator.controllers import CosineReference
+from learners.metrics import PASSIVE_VAR_FLOOR, tau_nmse
+from sim.outputs import write_text_atomic
 
 MODELS = ("analytic", "sysid", "ffnn", "delan")
 SCALES = (1.0, 2.0, 3.0, 4.0)
@@ -60,19 +65,27 @@ def reference(kind: str, scale: float = 1.0) -> CosineReference:
 
 
 class MotorSideLink:
-    """Wraps a :class:`hil_emulator.blocks.SensorLink`: the encoder sees ``q + tau / K`` with ``tau``
-    the torque currently held by the actuator (cable stretch under load, quasi-static)."""
+    """A sensor block around a :class:`hil_emulator.blocks.SensorLink`: the encoder sees
+    ``q + tau / K`` with ``tau`` the plant's ``tau`` port, the actuator torque applied over the last
+    tick (cable stretch under load, quasi-static). Ports: ``q``, ``qd``, ``tau`` ``[n]`` -> the link's."""
 
-    def __init__(self, link, actuator, stiffness):
-        self.link, self.actuator = link, actuator
+    inputs = ("q", "qd", "tau")
+    outputs = ("delivered", "stamp_ns", "counts", "y")
+
+    def __init__(self, link, stiffness):
+        self.link = link
         self.k_inv = 1.0 / np.asarray(stiffness, dtype=np.float64)
 
-    def push(self, tick, q, qd):
-        tau = np.zeros_like(q)
-        tau[list(self.actuator.joints)] = np.clip(
-            self.actuator.u_held, -self.actuator.u_max, self.actuator.u_max
-        )
-        return self.link.push(tick, q + tau * self.k_inv, qd)
+    @property
+    def state(self):
+        return self.link.state
+
+    def reset(self) -> dict:
+        return self.link.reset()
+
+    def update(self, tick: int, inputs) -> dict:
+        q = inputs["q"] + inputs["tau"] * self.k_inv
+        return self.link.update(tick, {"q": q, "qd": inputs["qd"]})
 
 
 @dataclass
@@ -119,16 +132,14 @@ def _hardware(system, seed: int, violation: str):
     # model whose feed-forward exceeds them at high velocity scales yields a tracking error, not a stop
     hw.safety.stop_on_command_limit = False
     if violation == "motor_encoder":
-        hw.link = MotorSideLink(hw.link, hw.actuator, CABLE_STIFFNESS)
+        hw.link = MotorSideLink(hw.link, CABLE_STIFFNESS)
     return hw
 
 
 def _controller(model, hw, ref):
-    from hil_emulator.blocks import Actuator
     from hil_emulator.controllers import InverseDynamicsController
 
-    a = hw.actuator
-    return InverseDynamicsController(model, Actuator(a.kind, a.joints, a.n, u_max=a.u_max), ref)
+    return InverseDynamicsController(model, hw.actuator.law, ref)
 
 
 def collect(system, plant, preset: IdPreset, path: Path, violation: str, seed: int = 0) -> tuple[dict, dict]:
@@ -247,11 +258,14 @@ def run(
     progress: bool = True,
     preset: IdPreset | None = None,
     models=MODELS,
+    report: Report = no_report,
 ) -> dict:
-    """Run the experiment into ``out_dir``; returns the metrics (also written to metrics.json)."""
+    """Run the experiment into ``out_dir``; returns the metrics (also written to metrics.json).
+    ``report`` receives the progress (:mod:`experiments.progress`)."""
     import torch
 
     from sim import load_system
+    from sim.rigid_body import rigid_body_model
 
     torch.set_num_threads(1)
     out = Path(out_dir)
@@ -263,7 +277,7 @@ def run(
     if violations is not None:
         preset.violations = tuple(violations)
     system = load_system("wam4")
-    plant = WamFast()
+    plant = rigid_body_model(system)
     t_start = time.perf_counter()
     metrics: dict = {"settings": asdict(preset), "variants": {}, "timings_s": {}}
 
@@ -271,8 +285,11 @@ def run(
         if progress:
             print(f"[id-control {time.perf_counter() - t_start:6.1f}s] {msg}", flush=True)
 
+    costs = {"collect and fit": 2.0, "track": 1.0}  # relative, from the quick preset's timings
+    steps = Steps(report, {f"{v}: {k}": c for v in preset.violations for k, c in costs.items()})
     for violation in preset.violations:
         t0 = time.perf_counter()
+        steps.start(f"{violation}: collect and fit")
         train, info = collect(system, plant, preset, out / "data" / f"wam4_{violation}.mcap", violation)
         cut = int(0.8 * len(train["q"]))
         test = {k: v[cut:] for k, v in train.items()}
@@ -281,7 +298,7 @@ def run(
         log(f"{violation}: collected {info['recorded_s']:.0f} s, {len(train['q'])} train samples")
         fitted: dict = {"analytic": [plant]}
         if "sysid" in models:
-            fitted["sysid"] = [WamFast.fit(train)]
+            fitted["sysid"] = [fit_sysid("wam4", train, joint_weights="std").dynamics(0)]
         if "ffnn" in models:
             ff, _ = train_ffnn(
                 "wam4",
@@ -303,10 +320,12 @@ def run(
                 lr=preset.lr,
                 batch_size=preset.batch_size,
             )
-            fitted["delan"] = [NumpyDelan(dl, k) for k in range(preset.model_seeds)]
+            fitted["delan"] = [dl.dynamics(k) for k in range(preset.model_seeds)]  # the Warp path
         t_fit = time.perf_counter() - t0
         log(f"{violation}: models fitted ({t_fit:.0f} s incl. collection)")
-        fit = {m: _stats([tau_nmse(x, test) for x in ms]) for m, ms in fitted.items()}
+        fit = {m: _stats([tau_nmse(x, test, PASSIVE_VAR_FLOOR) for x in ms]) for m, ms in fitted.items()}
+        steps.finish(f"{violation}: collect and fit")
+        steps.start(f"{violation}: track")
         res: dict = {}
         t0 = time.perf_counter()
         for m, ms in fitted.items():
@@ -331,6 +350,7 @@ def run(
             )
         metrics["variants"][violation] = {"tracking": res, "fit_tau_nmse_test": fit, "data": info}
         metrics["timings_s"][violation] = {"collect_fit": t_fit, "track": time.perf_counter() - t0}
+        steps.finish(f"{violation}: track")
         if violation == preset.violations[0] and "delan" in fitted:
             n_lat = preset.latency_steps
             metrics["latency"] = {
@@ -342,11 +362,11 @@ def run(
                 metrics["latency"]["ffnn"] = step_latency(fitted["ffnn"][0], n_lat)
     metrics["findings"] = findings(metrics)
     metrics["timings_s"]["total"] = time.perf_counter() - t_start
-    (out / "metrics.json").write_text(json.dumps(metrics, indent=2, default=float))
+    write_text_atomic(out / "metrics.json", json.dumps(metrics, indent=2, default=float))
     from experiments.control_report import id_figure, id_report
 
     id_figure(out, metrics)
-    (out / "report.md").write_text(id_report(metrics))
+    write_text_atomic(out / "report.md", id_report(metrics))
     log(f"done -> {out}")
     return metrics
 

@@ -35,6 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
+from experiments.progress import Report, Steps, no_report
 from learners.metrics import (
     energy_drift,
     energy_tracking_error,
@@ -44,6 +45,7 @@ from learners.metrics import (
     valid_prediction_time,
 )
 from learners.training import Trainer, make_config
+from sim.outputs import write_text_atomic
 
 MODELS = ("delan-structured", "delan-blackbox", "hnn-structured", "hnn-blackbox", "ffnn", "sysid")
 DATASETS = ("character", "uniform")
@@ -291,12 +293,28 @@ def _estimated_cost(preset: Preset, ds: str, name: str, n: int) -> float:
     return per_sample * work
 
 
+EVAL_COST_SHARE = 0.05  # estimated cost of evaluating one model, as a share of the dearest training
+
+
+def _job_costs(preset: Preset, jobs: list[tuple[str, str]], sizes: dict) -> dict[str, float]:
+    """Progress steps of the experiment and their relative costs: train, then evaluate, each job."""
+    train = {f"train {ds}/{m}": _estimated_cost(preset, ds, m, sizes[ds]) for ds, m in jobs}
+    floor = EVAL_COST_SHARE * max(train.values(), default=1.0) or 1.0
+    steps = {}
+    for ds, m in jobs:
+        steps[f"train {ds}/{m}"] = max(train[f"train {ds}/{m}"], floor)
+        steps[f"evaluate {ds}/{m}"] = floor
+    return steps
+
+
 def _train_job(preset: Preset, ds: str, name: str, ckpt: str) -> float:
     """Worker process: train one model to its checkpoint; returns the training wall time (s)."""
     import torch
 
     import sim
+    from experiments.cli import configure_process
 
+    configure_process()  # a spawned process: its own Warp configuration
     torch.set_num_threads(1)
     t0 = time.time()
     system = sim.load_system("pendulum2", damping=False)
@@ -309,7 +327,7 @@ def _train_job(preset: Preset, ds: str, name: str, ckpt: str) -> float:
 
 
 def _train_parallel(
-    preset: Preset, jobs: list[tuple[str, str]], sizes: dict, out: Path, workers: int, log
+    preset: Preset, jobs: list[tuple[str, str]], sizes: dict, out: Path, workers: int, log, steps: Steps
 ) -> dict:
     """Train ``jobs`` [(dataset, model)] in ``workers`` processes, longest first (``sizes``: training
     samples per data set), each to its checkpoint (the evaluation then resumes from them); returns
@@ -332,6 +350,7 @@ def _train_parallel(
             ds, name = futs[fut]
             times[(ds, name)] = fut.result()  # re-raises a worker's error (its name, epoch, seed)
             log(f"[{ds}] {name}: trained in {times[(ds, name)]:.0f} s (worker)")
+            steps.finish(f"train {ds}/{name}")
     return times
 
 
@@ -346,11 +365,13 @@ def run(
     log=print,
     resume: bool = False,
     workers: int = 1,
+    report: Report = no_report,
 ) -> dict:
     """Run the experiment; returns the metrics dict (also written to ``out_dir/metrics.json``).
 
     ``workers`` > 1 trains the models in that many processes first (longest first; Warp's CPU
-    launches use one core each), then evaluates them here from their checkpoints."""
+    launches use one core each), then evaluates them here from their checkpoints. ``report``
+    receives the progress (:mod:`experiments.progress`), in units of estimated training cost."""
     import sim
 
     out = Path(out_dir)
@@ -365,10 +386,11 @@ def run(
     raw: dict = {}
     timings: dict = {}
     worker_times: dict = {}
+    jobs = [(ds, name) for ds in datasets for name in models]
+    sizes = {ds: len(data[ds]["train"]["q"]) for ds in datasets}
+    steps = Steps(report, _job_costs(preset, jobs, sizes))
     if workers > 1:
-        jobs = [(ds, name) for ds in datasets for name in models]
-        sizes = {ds: len(data[ds]["train"]["q"]) for ds in datasets}
-        worker_times = _train_parallel(preset, jobs, sizes, out, workers, log)
+        worker_times = _train_parallel(preset, jobs, sizes, out, workers, log, steps)
         resume = True
     for ds in datasets:
         d = data[ds]
@@ -376,6 +398,8 @@ def run(
         metrics[ds], raw[ds], timings[ds] = {}, {"truth": troll}, {}
         for name in models:
             t0 = time.time()
+            if (ds, name) not in worker_times:
+                steps.start(f"train {ds}/{name}")
             cfg = train_config(preset, ds, name, progress)
             ckpt = out / "checkpoints" / f"{ds}_{name}.ckpt"
             trainer = Trainer(cfg, d["train"], checkpoint_path=ckpt)
@@ -383,6 +407,9 @@ def run(
             if resumed:
                 trainer.resume()  # continues (or skips) training; refuses another data set or config
             hist = trainer.run()
+            if (ds, name) not in worker_times:
+                steps.finish(f"train {ds}/{name}")
+            steps.start(f"evaluate {ds}/{name}")
             t_eval0 = time.time()
             t_train = worker_times.get((ds, name), t_eval0 - t0)
             res, pr = evaluate_model(trainer.model, truth, d, troll)
@@ -397,15 +424,16 @@ def run(
                 "trained_in_worker": (ds, name) in worker_times,
                 "final_train_loss": float(np.mean(hist["train_loss"][-1])) if hist["train_loss"] else None,
             }
+            steps.finish(f"evaluate {ds}/{name}")
             m = metrics[ds][name]
             log(
                 f"[{ds}] {name}: tau nMSE {m['tau_nmse']['mean']:.2e}, VPT {m['vpt_s']['mean']:.2f} s "
                 f"(train {t_train:.0f} s, eval {timings[ds][name]['eval_s']:.0f} s)"
             )
     wall = time.time() - t_start
-    (out / "metrics.json").write_text(json.dumps(metrics, indent=1))
-    (out / "run.json").write_text(
-        json.dumps({"preset": asdict(preset), "wall_s": wall, "timings": timings}, indent=1)
+    write_text_atomic(out / "metrics.json", json.dumps(metrics, indent=1))
+    write_text_atomic(
+        out / "run.json", json.dumps({"preset": asdict(preset), "wall_s": wall, "timings": timings}, indent=1)
     )
     from experiments.model_prediction_report import write_figures, write_report
 

@@ -4,8 +4,14 @@ from __future__ import annotations
 
 import warnings
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+from sim.outputs import save_figure_atomic, write_text_atomic
+
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
 
 LABELS = {
     "delan-structured": "structured Lagrangian",
@@ -116,78 +122,100 @@ def write_report(path: Path, metrics: dict, preset, timings: dict, wall: float) 
         f"fig_rollout_{ds}.png" for ds in metrics
     ]
     lines += ["", "Figures: " + ", ".join(f"`{f}`" for f in figs) + ".", ""]
-    path.write_text("\n".join(lines))
+    write_text_atomic(path, "\n".join(lines))
+
+
+COLORS = {
+    "delan-structured": "C0",
+    "delan-blackbox": "C1",
+    "hnn-structured": "C2",
+    "hnn-blackbox": "C3",
+    "ffnn": "C4",
+    "sysid": "C5",
+}
+FIGURE_WIDTH = 16.0  # inches: four panels a row
+INVERSE_FIGSIZE = (FIGURE_WIDTH, 6.0)  # inches: 2 joints x 4 torque components
+INVERSE_DPI = 90
+ROLLOUT_PANEL_HEIGHT = 3.0  # inches per row (one joint of one trajectory)
+ROLLOUT_DPI = 80
+ROLLOUT_TRAJECTORIES = 2  # trajectories shown per data set
+
+
+def inverse_figure(test: dict, predictions: dict) -> Figure:
+    """The character test set's torque and its components (truth, black) and each model's prediction
+    (mean over seeds) per joint. ``predictions``: ``{model: {"inverse": {"tau", "m", "c", "g"}}}`` with
+    ``[S, N, n]`` arrays (a ``"truth"`` entry is skipped)."""
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=INVERSE_FIGSIZE)
+    axes = fig.subplots(2, 4, sharex=True)
+    for j in range(2):
+        for c, (key, title) in enumerate((("tau", "τ"), ("m", "H q̈"), ("c", "c(q, q̇)"), ("g", "g(q)"))):
+            ax = axes[j, c]
+            ax.plot(test[key][:, j], "k", lw=2, label="truth")
+            for name, pr in predictions.items():
+                if name == "truth":
+                    continue
+                y = np.nanmean(pr["inverse"][key][..., j], axis=0)
+                ax.plot(y, color=COLORS.get(name), lw=1, label=name)
+            ax.set_title(f"{title}, joint {j + 1}")
+    axes[0, 0].legend(fontsize=7)
+    for ax in axes[1]:
+        ax.set_xlabel("test sample (letters e, q, v)")
+    fig.tight_layout()
+    return fig
+
+
+def rollout_figure(ds: str, d: dict, raw: dict) -> Figure:
+    """Rollouts of the first :data:`ROLLOUT_TRAJECTORIES` test trajectories of data set ``ds``: q, qd,
+    p per joint and the energy, truth (black) and each model's median over seeds. ``d``: the data set
+    (``dt``, ``traj`` labels); ``raw``: ``{"truth": {...}, model: {"rollout": {...}}}``."""
+    from matplotlib.figure import Figure
+
+    truth = raw["truth"]
+    B, T1 = truth["q"].shape[:2]
+    t = np.arange(T1) * d["dt"]
+    nb = min(B, ROLLOUT_TRAJECTORIES)
+    fig = Figure(figsize=(FIGURE_WIDTH, ROLLOUT_PANEL_HEIGHT * nb * 2))
+    axes = fig.subplots(nb * 2, 4, sharex=True, squeeze=False)
+    for b in range(nb):
+        for j in range(2):
+            row = axes[2 * b + j]
+            for c, key in enumerate(("q", "qd", "p", "energy")):
+                ax = row[c]
+                if key == "energy" and j == 1:
+                    ax.axis("off")
+                    continue
+                yt = truth[key][b] if key == "energy" else truth[key][b, :, j]
+                ax.plot(t, yt, "k", lw=2, label="truth")
+                for name, pr in raw.items():
+                    if name == "truth":
+                        continue
+                    ro = pr["rollout"]
+                    if key == "p" and "p" not in ro:
+                        continue
+                    y = ro[key][:, b] if key == "energy" else ro[key][:, b, :, j]
+                    with np.errstate(all="ignore"), warnings.catch_warnings():
+                        warnings.simplefilter("ignore", RuntimeWarning)  # all seeds diverged: NaN
+                        ym = np.nanmedian(y, axis=0)
+                    ax.plot(t, ym, color=COLORS.get(name), lw=1, label=name)
+                lim = np.nanmax(np.abs(yt)) * 2 + 1e-3
+                ax.set_ylim(-lim if key != "energy" else np.nanmin(yt) - lim / 2, lim)
+                ax.set_title(
+                    f"{ds} {d['traj'][b]['label']}: {key}" + ("" if key == "energy" else f"[{j + 1}]")
+                )
+    axes[0, 0].legend(fontsize=7)
+    fig.tight_layout()
+    return fig
 
 
 def write_figures(out: Path, data: dict, raw: dict) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    colors = {
-        "delan-structured": "C0",
-        "delan-blackbox": "C1",
-        "hnn-structured": "C2",
-        "hnn-blackbox": "C3",
-        "ffnn": "C4",
-        "sysid": "C5",
-    }
+    """``fig_inverse_character.png`` (:func:`inverse_figure`, when the character set ran) and
+    ``fig_rollout_<data set>.png`` (:func:`rollout_figure`) per data set."""
     if "character" in raw:
-        test = data["character"]["test"]
-        fig, axes = plt.subplots(2, 4, figsize=(16, 6), sharex=True)
-        for j in range(2):
-            for c, (key, title) in enumerate((("tau", "τ"), ("m", "H q̈"), ("c", "c(q, q̇)"), ("g", "g(q)"))):
-                ax = axes[j, c]
-                ax.plot(test[key][:, j], "k", lw=2, label="truth")
-                for name, pr in raw["character"].items():
-                    if name == "truth":
-                        continue
-                    y = np.nanmean(pr["inverse"][key][..., j], axis=0)
-                    ax.plot(y, color=colors.get(name), lw=1, label=name)
-                ax.set_title(f"{title}, joint {j + 1}")
-        axes[0, 0].legend(fontsize=7)
-        for ax in axes[1]:
-            ax.set_xlabel("test sample (letters e, q, v)")
-        fig.tight_layout()
-        fig.savefig(out / "fig_inverse_character.png", dpi=90)
-        plt.close(fig)
+        fig = inverse_figure(data["character"]["test"], raw["character"])
+        save_figure_atomic(fig, out / "fig_inverse_character.png", INVERSE_DPI)
     for ds in ("uniform", "character"):
-        if ds not in raw:
-            continue
-        d = data[ds]
-        truth = raw[ds]["truth"]
-        B, T1 = truth["q"].shape[:2]
-        t = np.arange(T1) * d["dt"]
-        nb = min(B, 2)
-        fig, axes = plt.subplots(nb * 2, 4, figsize=(16, 3 * nb * 2), sharex=True, squeeze=False)
-        for b in range(nb):
-            for j in range(2):
-                row = axes[2 * b + j]
-                for c, key in enumerate(("q", "qd", "p", "energy")):
-                    ax = row[c]
-                    if key == "energy" and j == 1:
-                        ax.axis("off")
-                        continue
-                    yt = truth[key][b] if key == "energy" else truth[key][b, :, j]
-                    ax.plot(t, yt, "k", lw=2, label="truth")
-                    for name, pr in raw[ds].items():
-                        if name == "truth":
-                            continue
-                        ro = pr["rollout"]
-                        if key == "p" and "p" not in ro:
-                            continue
-                        y = ro[key][:, b] if key == "energy" else ro[key][:, b, :, j]
-                        with np.errstate(all="ignore"), warnings.catch_warnings():
-                            warnings.simplefilter("ignore", RuntimeWarning)  # all seeds diverged: NaN
-                            ym = np.nanmedian(y, axis=0)
-                        ax.plot(t, ym, color=colors.get(name), lw=1, label=name)
-                    lim = np.nanmax(np.abs(yt)) * 2 + 1e-3
-                    ax.set_ylim(-lim if key != "energy" else np.nanmin(yt) - lim / 2, lim)
-                    ax.set_title(
-                        f"{ds} {d['traj'][b]['label']}: {key}" + ("" if key == "energy" else f"[{j + 1}]")
-                    )
-        axes[0, 0].legend(fontsize=7)
-        fig.tight_layout()
-        fig.savefig(out / f"fig_rollout_{ds}.png", dpi=80)
-        plt.close(fig)
+        if ds in raw:
+            fig = rollout_figure(ds, data[ds], raw[ds])
+            save_figure_atomic(fig, out / f"fig_rollout_{ds}.png", ROLLOUT_DPI)

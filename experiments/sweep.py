@@ -65,6 +65,7 @@ class SweepConfig:
 
 
 _GRID_KEYS = ("system", "model", "dataset")
+WORKER_LOG = "worker.log"  # a Ray task's output, beside its result.json
 
 
 def load_sweep_config(path: str | Path) -> SweepConfig:
@@ -157,13 +158,16 @@ def write_result(out: Path, cell: dict, metrics: dict, wall_s: float) -> dict:
 
 
 def read_result(out: Path, cell: dict) -> dict | None:
-    """The task's valid record, or None if it is missing, unreadable, corrupt or for another config."""
+    """The task's valid record, or None if it is missing, unreadable, corrupt or for another config
+    (a file that is not JSON, not a JSON object, or has no digest counts as corrupt: it is recomputed)."""
     path = result_path(out, cell)
     try:
         record = json.loads(path.read_text())
-        digest = record.pop("sha256")
-    except (OSError, ValueError, KeyError, AttributeError, TypeError):
+    except (OSError, ValueError):
         return None
+    if not isinstance(record, dict) or not isinstance(record.get("sha256"), str):
+        return None
+    digest = record.pop("sha256")
     if hashlib.sha256(_canonical(record).encode()).hexdigest() != digest:
         return None
     if record.get("task_id") != cell["task_id"] or task_id(record.get("config", {})) != cell["task_id"]:
@@ -177,7 +181,7 @@ TaskFn = Callable[[dict, Path], dict]
 
 
 def execute_task(cell: dict, out: str) -> dict:
-    """Run one task and store its result (runs inside a worker process for the Ray engine)."""
+    """Run one task and store its result (in this process: the local engine)."""
     from experiments.sweep_tasks import resolve_task
 
     out_path = Path(out)
@@ -189,6 +193,16 @@ def execute_task(cell: dict, out: str) -> dict:
     return write_result(out_path, cell, metrics, time.perf_counter() - t0)
 
 
+def execute_task_logged(cell: dict, out: str) -> dict:
+    """:func:`execute_task` in a Ray worker, its output going to ``OUT/tasks/<task_id>/worker.log``."""
+    from experiments.cli import configure_process
+    from experiments.ray_engine import task_log
+
+    configure_process()  # a Ray worker is a process of its own
+    with task_log(result_path(Path(out), cell).parent / WORKER_LOG):
+        return execute_task(cell, out)
+
+
 @dataclass
 class SweepOutcome:
     records: list[dict]
@@ -198,9 +212,11 @@ class SweepOutcome:
 
 
 def _progress(total: int, initial: int):
-    from tqdm import tqdm
+    from experiments.progress import progress_bar
 
-    return tqdm(total=total, initial=initial, desc="tasks", unit="task", dynamic_ncols=True)
+    bar = progress_bar("tasks", total=total, unit="task")
+    bar.update(initial)
+    return bar
 
 
 def _run_local(pending: list[dict], out: Path, bar) -> dict[str, str]:
@@ -209,37 +225,19 @@ def _run_local(pending: list[dict], out: Path, bar) -> dict[str, str]:
         bar.set_postfix_str(f"running {cell['task_id']} {cell['model']}")
         try:
             execute_task(cell, str(out))
-        except Exception as exc:  # a task's own error is reported, the sweep goes on
+        except DelanError as exc:  # a task's user-facing error is reported, the sweep goes on
             failed[cell["task_id"]] = f"{type(exc).__name__}: {exc}"
         bar.update(1)
     return failed
 
 
-def start_ray(workers: int, address: str | None):
-    """Join the cluster at ``address``, or start a private Ray instance on loopback with ``workers``
-    CPUs; a no-op if Ray is already initialised in this process. Returns the ``ray`` module."""
-    import ray
-
-    if not ray.is_initialized():
-        if address:
-            ray.init(address=address, log_to_driver=False)
-        else:
-            os.environ.setdefault("RAY_AUTH_MODE", "disabled")  # a private instance on loopback
-            ray.init(
-                address="local",
-                num_cpus=workers,
-                include_dashboard=False,
-                _node_ip_address="127.0.0.1",
-                log_to_driver=False,
-            )
-    return ray
-
-
 def _run_ray(pending: list[dict], out: Path, bar, workers: int, address: str | None, retries: int):
+    from experiments.ray_engine import start_ray, task_failure
     from experiments.sweep_tasks import estimate_cost
 
     ray = start_ray(workers, address)
-    remote = ray.remote(num_cpus=1, max_retries=retries, retry_exceptions=False)(execute_task)
+    remote = ray.remote(num_cpus=1, max_retries=retries, retry_exceptions=False)(execute_task_logged)
+    bar.write(f"Ray: {workers} workers; each task's output goes to {out}/tasks/<task_id>/{WORKER_LOG}")
     # longest task first (LPT): the workers finish together instead of one waiting on a late long task
     order = sorted(pending, key=estimate_cost, reverse=True)
     refs = {remote.remote(cell, str(out.resolve())): cell for cell in order}
@@ -250,8 +248,8 @@ def _run_ray(pending: list[dict], out: Path, bar, workers: int, address: str | N
         for ref in done:
             try:
                 ray.get(ref)
-            except Exception as exc:  # task error, or worker died more than `retries` times
-                failed[refs[ref]["task_id"]] = f"{type(exc).__name__}: {str(exc).splitlines()[0]}"
+            except Exception as exc:  # task error, or worker died more than `retries` times: reported
+                failed[refs[ref]["task_id"]] = task_failure(exc)
             bar.update(1)
             bar.set_postfix_str(f"running {min(len(waiting), workers)} failed {len(failed)}")
     return failed

@@ -7,8 +7,14 @@ import json
 import math
 from collections import defaultdict
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+from sim.outputs import save_figure_atomic, write_text_atomic
+
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
 
 
 def _per_seed_values(metric) -> list[float] | None:
@@ -56,7 +62,7 @@ def write_report(out: Path, records: list[dict], failed: dict[str, str], title: 
     """Write ``out/results.json`` (the task records) and ``out/report.md``; return both paths."""
     out = Path(out)
     results = out / "results.json"
-    results.write_text(json.dumps(sorted(records, key=lambda r: r["task_id"]), indent=1))
+    write_text_atomic(results, json.dumps(sorted(records, key=lambda r: r["task_id"]), indent=1))
     table = summarise(records)
     metrics = sorted({m for per in table.values() for m in per})
     lines = [f"# Sweep {title}", "", f"{len(records)} tasks done, {len(failed)} failed.", ""]
@@ -77,26 +83,25 @@ def write_report(out: Path, records: list[dict], failed: dict[str, str], title: 
     if wall:
         lines += ["", f"Task wall time: total {np.nansum(wall):.1f} s, max {np.nanmax(wall):.1f} s."]
     report = out / "report.md"
-    report.write_text("\n".join(lines) + "\n")
+    write_text_atomic(report, "\n".join(lines) + "\n")
     return results, report
 
 
 FIGURE_METRICS = (("tau_nmse", "τ nMSE", True), ("vpt_s", "VPT [s]", False))
+FIGURE_DPI = 90
 
 
-def write_figure(path: Path, table: dict) -> Path | None:
+def sweep_figure(table: dict) -> Figure | None:
     """Bars of tau nMSE (log) and VPT per (system, data set, model, hyper-parameters), mean ± std over
-    seeds; None (no file) when no cell holds either metric."""
+    the finite per-seed values (a NaN bar where a cell has none); None when no cell holds either metric."""
     keys = [k for k in sorted(table) if any(m in table[k] for m, _, _ in FIGURE_METRICS)]
     if not keys:
         return None
-    import matplotlib
+    from matplotlib.figure import Figure
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    labels = [" / ".join(x for x in (k[2], k[3], k[1]) if x) for k in keys]
-    fig, axes = plt.subplots(1, len(FIGURE_METRICS), figsize=(5 + 0.5 * len(keys), 4), squeeze=False)
+    labels = [" / ".join(x for x in (k[2], k[3], k[1]) if x) for k in keys]  # model / hparams / data set
+    fig = Figure(figsize=(5 + 0.5 * len(keys), 4))
+    axes = fig.subplots(1, len(FIGURE_METRICS), squeeze=False)
     for ax, (metric, title, log) in zip(axes[0], FIGURE_METRICS, strict=True):
         stats = []
         for k in keys:
@@ -110,6 +115,13 @@ def write_figure(path: Path, table: dict) -> Path | None:
         if log and np.any(mean > 0):
             ax.set_yscale("log")
     fig.tight_layout()
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
+    return fig
+
+
+def write_figure(path: Path, table: dict) -> Path | None:
+    """:func:`sweep_figure` saved as a PNG at :data:`FIGURE_DPI`; None (no file) when there is no figure."""
+    fig = sweep_figure(table)
+    if fig is None:
+        return None
+    save_figure_atomic(fig, path, FIGURE_DPI)
     return path

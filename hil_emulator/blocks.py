@@ -1,8 +1,15 @@
 """Single-purpose emulator blocks with explicit state, each with its update equation.
 
-Conventions: per-joint vectors are float64 ``[n]`` numpy arrays (one robot, no batch axis); time
-stamps are integer ns; ``k`` is the 500 Hz tick index, ``T = 2 ms``. Every random block draws from
-its own ``numpy.random.Generator`` seeded at construction, so an episode is reproducible.
+Every block follows :class:`hil_emulator.protocol.Block`: declared ``inputs`` / ``outputs`` port
+names, one state dataclass (``state``), ``reset() -> initial outputs`` and
+``update(tick, inputs) -> outputs``. Parameters are set at construction and not changed by
+``update``; the motor law (:class:`MotorLaw`) and the stick-slip friction (:class:`StickSlipFriction`)
+are immutable laws that the plant evaluates at every substep, not clocked blocks.
+
+Conventions: per-joint vectors are float64 ``[n]`` numpy arrays (one robot; fleet mode adds a leading
+episode axis); time stamps are integer ns; ``k`` is the 500 Hz tick index, ``T = 2 ms``. Every
+random block draws from its own ``numpy.random.Generator`` in its state, seeded from the block's
+``seed`` by ``reset()`` (and at construction), so an episode is reproducible.
 
 Parameter sources (Quanser):
 - QUBE-Servo 2 (Quanser "QUBE-Servo 2 User Manual" / courseware model): encoders 2048 counts/rev
@@ -17,13 +24,14 @@ Parameter sources (Quanser):
 from __future__ import annotations
 
 import math
-from collections import deque
 from dataclasses import dataclass, field
+from typing import Any, ClassVar
 
 import numpy as np
 
 from hil_emulator.errors import HilConfigError
 from hil_emulator.mcap_io import TICK_NS
+from hil_emulator.protocol import Ports
 
 DT = TICK_NS * 1e-9  # s, one control tick
 TWO_PI = 2.0 * math.pi
@@ -33,19 +41,31 @@ TWO_PI = 2.0 * math.pi
 
 
 @dataclass
-class Encoder:
-    """Incremental encoder: ``c_k = round((q_k + bias + w_k) / r)``, ``y_k = r c_k``.
+class EncoderState:
+    """The encoder's noise generator."""
 
+    rng: np.random.Generator
+
+
+@dataclass
+class Encoder:
+    """Incremental encoder (quantiser): ``c_k = round((q_k + bias + w_k) / r)``, ``y_k = r c_k``.
+
+    Ports: ``q`` ``[n]`` (true position) -> ``counts`` ``[n]`` int64, ``y`` ``[n]`` (measured position).
     ``resolution`` r ``[n]`` (rad or m per count), ``bias`` ``[n]`` (calibration offset: where the
-    encoder's zero lies, rad or m), ``noise_std`` ``[n]`` (Gaussian w_k before quantisation).
-    Counts are int64 and unbounded (continuous joints keep counting through full turns).
+    encoder's zero lies, rad or m), ``noise_std`` ``[n]`` (Gaussian w_k before quantisation, drawn
+    from the state's generator). Counts are int64 and unbounded (continuous joints keep counting
+    through full turns).
     """
+
+    inputs: ClassVar[tuple[str, ...]] = ("q",)
+    outputs: ClassVar[tuple[str, ...]] = ("counts", "y")
 
     resolution: np.ndarray
     bias: np.ndarray | None = None
     noise_std: np.ndarray | None = None
     seed: int = 0
-    rng: np.random.Generator = field(init=False, repr=False)
+    state: EncoderState = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         self.resolution = np.asarray(self.resolution, dtype=np.float64)
@@ -54,17 +74,22 @@ class Encoder:
         self.noise_std = None if self.noise_std is None else np.asarray(self.noise_std, dtype=np.float64)
         if (self.resolution <= 0).any():
             raise HilConfigError(f"encoder resolution must be > 0, got {self.resolution}")
-        self.rng = np.random.default_rng(self.seed)
+        self.reset()
 
-    def counts(self, q: np.ndarray) -> np.ndarray:
-        """Integer counts ``[n]`` (int64) of the true position ``q`` ``[n]``."""
-        x = q + self.bias
+    def reset(self) -> dict[str, Any]:
+        self.state = EncoderState(np.random.default_rng(self.seed))
+        n = self.resolution.shape[0]
+        return {"counts": np.zeros(n, dtype=np.int64), "y": np.zeros(n)}
+
+    def update(self, tick: int, inputs: Ports) -> dict[str, Any]:
+        x = inputs["q"] + self.bias
         if self.noise_std is not None:
-            x = x + self.noise_std * self.rng.standard_normal(x.shape[0])
-        return np.rint(x / self.resolution).astype(np.int64)
+            x = x + self.noise_std * self.state.rng.standard_normal(x.shape)
+        counts = np.rint(x / self.resolution).astype(np.int64)
+        return {"counts": counts, "y": self.position(counts)}
 
     def position(self, counts: np.ndarray) -> np.ndarray:
-        """Measured position ``y = r c`` ``[n]`` (float64)."""
+        """Measured position ``y = r c`` ``[n]`` (float64) of integer ``counts``."""
         return counts * self.resolution
 
 
@@ -74,100 +99,226 @@ def counts_per_rev(n: float) -> float:
 
 
 @dataclass
-class Sample:
-    """A delivered sensor sample: ``tick`` (delivery), ``stamp_ns`` (sample time incl. jitter)."""
+class SensorLinkState:
+    """Samples in flight: a ring of ``delay_ticks + 1`` slots (``stamp_ns [D+1]``, ``counts [D+1, n]``,
+    ``y [D+1, n]``, ``valid [D+1]``: False for a dropped sample or a slot not yet written), the
+    number of samples taken so far, and the generator of jitter and drops."""
 
-    tick: int
-    stamp_ns: int
+    rng: np.random.Generator
+    stamp_ns: np.ndarray
     counts: np.ndarray
-    q: np.ndarray
+    y: np.ndarray
+    valid: np.ndarray
+    taken: int = 0
 
 
 @dataclass
 class SensorLink:
-    """Sampling jitter, transport delay and drops between the encoder and the controller.
+    """Sampling jitter, quantisation (its :class:`Encoder`), transport delay and drops between the
+    plant and the controller.
 
-    At tick k the position is sampled at ``t = k T + d_k``, ``d_k ~ N(0, jitter_ns²)`` clipped to
-    ``+-T/2`` (first-order: ``q(t) ~ q_k + qd_k d_k``), stamped ``stamp = k T + d_k``, and delivered
-    at tick ``k + delay_ticks``; each sample is lost with probability ``drop_prob``. ``push`` returns
-    the sample delivered this tick, or None (a gap).
+    Ports: ``q``, ``qd`` ``[n]`` (plant state at tick k) -> ``delivered`` (bool), ``stamp_ns`` (int),
+    ``counts`` ``[n]``, ``y`` ``[n]`` (the sample delivered this tick; stale values when
+    ``delivered`` is False). At tick k the position is sampled at ``t = k T + d_k``,
+    ``d_k ~ N(0, jitter_ns²)`` rounded and clipped to ``+-T/2`` (first-order: ``q(t) ~ q_k + qd_k d_k``),
+    quantised, stamped ``k T + d_k`` and delivered at tick ``k + delay_ticks``; each sample is lost
+    with probability ``drop_prob``. Draw order per tick: jitter, encoder noise, drop.
     """
+
+    inputs: ClassVar[tuple[str, ...]] = ("q", "qd")
+    outputs: ClassVar[tuple[str, ...]] = ("delivered", "stamp_ns", "counts", "y")
 
     encoder: Encoder
     delay_ticks: int = 0
     drop_prob: float = 0.0
     jitter_ns: float = 0.0
     seed: int = 1
-    queue: deque = field(default_factory=deque, repr=False)
-    rng: np.random.Generator = field(init=False, repr=False)
+    state: SensorLinkState = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         if self.delay_ticks < 0 or not 0.0 <= self.drop_prob < 1.0 or self.jitter_ns < 0:
             raise HilConfigError("sensor link needs delay_ticks >= 0, 0 <= drop_prob < 1, jitter_ns >= 0")
-        self.rng = np.random.default_rng(self.seed)
+        self.reset()
 
-    def push(self, tick: int, q: np.ndarray, qd: np.ndarray) -> Sample | None:
+    def reset(self) -> dict[str, Any]:
+        self.encoder.reset()
+        slots, n = self.delay_ticks + 1, self.encoder.resolution.shape[0]
+        self.state = SensorLinkState(
+            np.random.default_rng(self.seed),
+            np.zeros(slots, dtype=np.int64),
+            np.zeros((slots, n), dtype=np.int64),
+            np.zeros((slots, n)),
+            np.zeros(slots, dtype=bool),
+        )
+        return {"delivered": False, "stamp_ns": 0, "counts": self.state.counts[0].copy(), "y": np.zeros(n)}
+
+    def update(self, tick: int, inputs: Ports) -> dict[str, Any]:
+        st = self.state
+        q = inputs["q"]
         d = 0
         if self.jitter_ns > 0:
-            d = int(np.clip(round(self.rng.normal(0.0, self.jitter_ns)), -TICK_NS // 2, TICK_NS // 2))
-            q = q + qd * (d * 1e-9)
-        counts = self.encoder.counts(q)
-        dropped = self.drop_prob > 0 and self.rng.random() < self.drop_prob
-        if not dropped:
-            self.queue.append(
-                Sample(tick + self.delay_ticks, tick * TICK_NS + d, counts, self.encoder.position(counts))
-            )
-        if self.queue and self.queue[0].tick <= tick:
-            return self.queue.popleft()
-        return None
+            d = int(np.clip(round(st.rng.normal(0.0, self.jitter_ns)), -TICK_NS // 2, TICK_NS // 2))
+            q = q + inputs["qd"] * (d * 1e-9)
+        enc = self.encoder.update(tick, {"q": q})
+        dropped = self.drop_prob > 0 and st.rng.random() < self.drop_prob
+        slots = self.delay_ticks + 1
+        i = st.taken % slots
+        st.stamp_ns[i] = tick * TICK_NS + d
+        st.counts[i] = enc["counts"]
+        st.y[i] = enc["y"]
+        st.valid[i] = not dropped
+        j = (st.taken - self.delay_ticks) % slots  # the slot of the sample taken delay_ticks ago
+        delivered = st.taken >= self.delay_ticks and bool(st.valid[j])
+        st.taken += 1
+        return {
+            "delivered": delivered,
+            "stamp_ns": int(st.stamp_ns[j]),
+            "counts": st.counts[j].copy(),
+            "y": st.y[j].copy(),
+        }
 
 
 # ---------------------------------------------------------------------------------------------- filter
 
 
 @dataclass
+class VelocityFilterState:
+    """Last estimate ``v [n]`` and the previous sample (``y_prev [n]``, ``t_prev`` ns; None before the
+    first)."""
+
+    v: np.ndarray
+    y_prev: np.ndarray | None = None
+    t_prev: int | None = None
+
+
+@dataclass
 class VelocityFilter:
     """Online derivative filter ``G(s) = w s / (s + w)`` (Quanser drivers: w = 50 rad/s), Tustin.
 
-    With ``a = 2 / h`` and ``h`` the time since the previous sample (from the stamps; the nominal
-    2 ms when stamps do not increase):
-    ``v_k = ((a - w) v_{k-1} + a w (y_k - y_{k-1})) / (a + w)``; first sample: ``v = 0``.
+    Ports: ``stamp_ns`` (int), ``y`` ``[n]`` -> ``v`` ``[n]`` (rad/s or m/s). With ``a = 2 / h`` and
+    ``h`` the time since the previous sample (from the stamps; the nominal 2 ms when stamps do not
+    increase): ``v_k = ((a - w) v_{k-1} + a w (y_k - y_{k-1})) / (a + w)``; first sample: ``v = 0``.
+    Part of a controller (it filters the samples the controller is given).
     """
+
+    inputs: ClassVar[tuple[str, ...]] = ("stamp_ns", "y")
+    outputs: ClassVar[tuple[str, ...]] = ("v",)
 
     n: int
     omega: float = 50.0
-    v: np.ndarray = field(init=False)
-    y_prev: np.ndarray | None = field(init=False, default=None)
-    t_prev: int | None = field(init=False, default=None)
+    state: VelocityFilterState = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
-        self.v = np.zeros(self.n)
+        self.reset()
 
-    def update(self, stamp_ns: int, y: np.ndarray) -> np.ndarray:
-        if self.y_prev is None:
-            self.y_prev, self.t_prev = y.copy(), stamp_ns
-            return self.v.copy()
-        dt_ns = stamp_ns - self.t_prev
+    def reset(self) -> dict[str, Any]:
+        self.state = VelocityFilterState(np.zeros(self.n))
+        return {"v": np.zeros(self.n)}
+
+    def update(self, tick: int, inputs: Ports) -> dict[str, Any]:
+        st = self.state
+        y, stamp_ns = inputs["y"], inputs["stamp_ns"]
+        if st.y_prev is None:
+            st.y_prev, st.t_prev = y.copy(), stamp_ns
+            return {"v": st.v.copy()}
+        dt_ns = stamp_ns - st.t_prev
         h = (dt_ns if dt_ns > 0 else TICK_NS) * 1e-9
         a = 2.0 / h
-        self.v = ((a - self.omega) * self.v + (a * self.omega) * (y - self.y_prev)) / (a + self.omega)
-        self.y_prev, self.t_prev = y.copy(), stamp_ns
-        return self.v.copy()
+        st.v = ((a - self.omega) * st.v + (a * self.omega) * (y - st.y_prev)) / (a + self.omega)
+        st.y_prev, st.t_prev = y.copy(), stamp_ns
+        return {"v": st.v.copy()}
 
 
 # ---------------------------------------------------------------------------------------------- actuator
 
+ACTUATOR_KINDS = ("torque", "dc_motor", "ip02")
+
+
+@dataclass(frozen=True)
+class MotorLaw:
+    """The voltage -> force law of the actuated joints: ``force_j = g_u u_i - g_v qd_j`` for actuated
+    joint ``j = joints[i]`` (0 on the others), and its inverse.
+
+    ``kind`` "torque" (``g_u = 1``, ``g_v = 0``: u in N m / N), "dc_motor" (QUBE:
+    ``tau = k_m (V - k_m qd) / R_m``), "ip02" (``F = eta_g K_g eta_m K_t (r_mp V - K_g K_m xd) /
+    (R_m r_mp²)``); see :meth:`of_kind`. ``n`` joints in all. Immutable: the plant evaluates
+    :meth:`force` at every substep (back-EMF at the current velocity), a controller inverts its
+    nominal law (:meth:`invert`).
+    """
+
+    kind: str
+    joints: tuple[int, ...]
+    n: int
+    g_u: float  # N m (or N) per unit command
+    g_v: float  # N m s/rad (or N s/m) of back-EMF damping
+
+    @classmethod
+    def of_kind(
+        cls,
+        kind: str,
+        joints: tuple[int, ...],
+        n: int,
+        *,
+        R_m: float | None = None,
+        k_m: float = 0.042,
+        K_g: float = 3.71,
+        K_t: float = 0.00767,
+        r_mp: float = 6.35e-3,
+        eta_g: float = 0.9,
+        eta_m: float = 0.69,
+    ) -> MotorLaw:
+        """The law of a ``kind`` with its motor constants (SI; ``R_m`` default 8.4 ohm QUBE, 2.6 ohm
+        IP02; the IP02's K_m equals its K_t)."""
+        if kind not in ACTUATOR_KINDS:
+            raise HilConfigError(f"unknown actuator kind {kind!r} ({', '.join(ACTUATOR_KINDS)})")
+        joints = tuple(int(j) for j in joints)
+        if kind == "dc_motor":
+            r = 8.4 if R_m is None else R_m
+            return cls(kind, joints, n, k_m / r, k_m * k_m / r)
+        if kind == "ip02":
+            r = 2.6 if R_m is None else R_m
+            c = eta_g * K_g * eta_m * K_t / (r * r_mp**2)
+            return cls(kind, joints, n, c * r_mp, c * K_g * K_t)
+        return cls(kind, joints, n, 1.0, 0.0)
+
+    def force(self, u_eff, qd) -> list[float]:
+        """Generalised force (n floats) from the effective command ``u_eff [m]`` at velocity ``qd [n]``
+        (scalar Python: it runs at every plant substep)."""
+        gu, gv = self.g_u, self.g_v
+        out = [0.0] * self.n
+        for i, j in enumerate(self.joints):
+            out[j] = gu * float(u_eff[i]) - gv * qd[j]
+        return out
+
+    def invert(self, tau: np.ndarray, qd: np.ndarray) -> np.ndarray:
+        """Command ``u [m]`` that produces ``tau [n]`` on the actuated joints at velocity ``qd [n]``."""
+        idx = list(self.joints)
+        return (tau[idx] + self.g_v * qd[idx]) / self.g_u
+
+
+@dataclass
+class ActuatorState:
+    """The commands in flight (``pending [delay_ticks, m]``, a ring whose ``head`` is the oldest) and
+    the command held now (``u_held [m]``, before saturation)."""
+
+    pending: np.ndarray
+    head: int
+    u_held: np.ndarray
+
 
 @dataclass
 class Actuator:
-    """Command path ``u -> delay -> saturation -> dead-band -> force law`` for the actuated joints.
+    """Command path ``u -> delay -> saturation -> dead-band`` of the actuated joints; the plant turns
+    the effective command into a force with :attr:`law` (:class:`MotorLaw`) at every substep.
 
-    ``kind``: "torque" (u in N m / N, force = u), "dc_motor" (QUBE: ``tau = k_m (V - k_m qd) / R_m``),
-    "ip02" (``F = eta_g K_g eta_m K_t (r_mp V - K_g K_m xd) / (R_m r_mp²)``).
-    ``joints``: indices of the actuated joints; ``u_max``: saturation per actuated joint (V or N m);
-    ``dead_band``: ``u_eff = sign(u) max(|u| - dead_band, 0)``; ``delay_ticks``: FIFO of commands.
-    ``force(u, qd)`` is evaluated at every plant substep (back-EMF uses the current velocity).
+    Ports: ``u`` ``[m]`` (the command sent this tick) -> ``u_eff`` ``[m]`` (V or N m / N):
+    ``u_held,k = u_{k - delay_ticks}`` (0 before the first), ``u_eff = clip(u_held, +-u_max)`` and then
+    ``sign(u) max(|u| - dead_band, 0)``. ``kind``, ``joints``, ``n`` and the motor constants make the
+    law (:meth:`MotorLaw.of_kind`); ``u_max``: saturation per actuated joint.
     """
+
+    inputs: ClassVar[tuple[str, ...]] = ("u",)
+    outputs: ClassVar[tuple[str, ...]] = ("u_eff",)
 
     kind: str
     joints: tuple[int, ...]
@@ -182,57 +333,40 @@ class Actuator:
     r_mp: float = 6.35e-3
     eta_g: float = 0.9
     eta_m: float = 0.69
-    queue: deque = field(default_factory=deque, repr=False)
-    u_held: np.ndarray = field(init=False)
+    law: MotorLaw = field(init=False)
+    state: ActuatorState = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
-        if self.kind not in ("torque", "dc_motor", "ip02"):
-            raise HilConfigError(f"unknown actuator kind {self.kind!r}")
-        if self.R_m is None:
-            self.R_m = 2.6 if self.kind == "ip02" else 8.4
+        if self.delay_ticks < 0 or self.dead_band < 0:
+            raise HilConfigError("actuator needs delay_ticks >= 0 and dead_band >= 0")
+        constants = {k: getattr(self, k) for k in ("R_m", "k_m", "K_g", "K_t", "r_mp", "eta_g", "eta_m")}
+        self.law = MotorLaw.of_kind(self.kind, self.joints, self.n, **constants)
+        self.joints = self.law.joints
         self.u_max = np.broadcast_to(np.asarray(self.u_max, dtype=np.float64), (len(self.joints),)).copy()
-        self.u_held = np.zeros(len(self.joints))
-        self._idx = np.array(self.joints, dtype=np.int64)
-        self._g = self._gain()
+        self.reset()
 
-    def command(self, u: np.ndarray) -> None:
-        """Queue a new command (it takes effect ``delay_ticks`` ticks later)."""
-        self.queue.append(np.asarray(u, dtype=np.float64).copy())
+    def reset(self) -> dict[str, Any]:
+        m = len(self.joints)
+        self.state = ActuatorState(np.zeros((self.delay_ticks, m)), 0, np.zeros(m))
+        return {"u_eff": np.zeros(m)}
 
-    def tick(self) -> np.ndarray:
-        """Advance one tick: pop the command due now; return the effective (saturated, dead-banded) u."""
-        while len(self.queue) > self.delay_ticks:
-            self.u_held = self.queue.popleft()
-        u = np.clip(self.u_held, -self.u_max, self.u_max)
+    def update(self, tick: int, inputs: Ports) -> dict[str, Any]:
+        st = self.state
+        u = np.array(inputs["u"], dtype=np.float64)
+        if self.delay_ticks:
+            st.u_held = st.pending[st.head].copy()
+            st.pending[st.head] = u
+            st.head = (st.head + 1) % self.delay_ticks
+        else:
+            st.u_held = u
+        u_eff = np.clip(st.u_held, -self.u_max, self.u_max)
         if self.dead_band > 0:
-            u = np.sign(u) * np.maximum(np.abs(u) - self.dead_band, 0.0)
-        return u
-
-    def _gain(self) -> tuple[float, float]:
-        """``force = g_u u - g_v qd`` per actuated joint."""
-        if self.kind == "dc_motor":
-            return self.k_m / self.R_m, self.k_m * self.k_m / self.R_m
-        if self.kind == "ip02":
-            c = self.eta_g * self.K_g * self.eta_m * self.K_t / (self.R_m * self.r_mp**2)
-            return c * self.r_mp, c * self.K_g * self.K_m_ip02
-        return 1.0, 0.0
-
-    @property
-    def K_m_ip02(self) -> float:
-        return self.K_t  # K_m = K_t for the IP02 motor (SI units)
+            u_eff = np.sign(u_eff) * np.maximum(np.abs(u_eff) - self.dead_band, 0.0)
+        return {"u_eff": u_eff}
 
     def force(self, u_eff, qd) -> list[float]:
-        """Generalised force (n floats) on the plant from the effective command and the velocity."""
-        gu, gv = self._g
-        out = [0.0] * self.n
-        for i, j in enumerate(self.joints):
-            out[j] = gu * float(u_eff[i]) - gv * qd[j]
-        return out
-
-    def invert(self, tau: np.ndarray, qd: np.ndarray) -> np.ndarray:
-        """Command ``u`` (actuated joints) that produces ``tau`` ``[n]`` at velocity ``qd`` (nominal law)."""
-        gu, gv = self._gain()
-        return (tau[self._idx] + gv * qd[self._idx]) / gu
+        """The motor law's force (:meth:`MotorLaw.force`), for a plant stepped with this actuator."""
+        return self.law.force(u_eff, qd)
 
 
 # ---------------------------------------------------------------------------------------------- friction
@@ -315,19 +449,29 @@ class StickSlipFriction:
 
 
 @dataclass
+class SafetyState:
+    """Safety has no state (its limits are parameters); the dataclass keeps the protocol uniform."""
+
+
+@dataclass
 class Safety:
-    """Hardware limits; ``check`` returns a reason string (episode stops) or None.
+    """Hardware limits. Ports: ``q``, ``qd`` ``[n]`` (plant state), ``u`` ``[m]`` (the controller's
+    last command) -> ``stop``: the reason the episode stops (str) or None.
 
     ``q_limits`` ``[n, 2]`` (inf for none), ``qd_limits`` ``[n]``, ``u_limits`` ``[m]`` (command
     limits of the actuated joints, used only when ``stop_on_command_limit``: the WAM driver faults
     on a torque over its limit, the Quanser amplifiers saturate instead).
     """
 
+    inputs: ClassVar[tuple[str, ...]] = ("q", "qd", "u")
+    outputs: ClassVar[tuple[str, ...]] = ("stop",)
+
     q_limits: np.ndarray
     qd_limits: np.ndarray
     u_limits: np.ndarray | None = None
     stop_on_command_limit: bool = False
     joint_names: tuple[str, ...] = ()
+    state: SafetyState = field(default_factory=SafetyState, init=False, repr=False)
 
     def __post_init__(self) -> None:
         self.q_limits = np.asarray(self.q_limits, dtype=np.float64)
@@ -337,59 +481,23 @@ class Safety:
     def _name(self, j: int) -> str:
         return self.joint_names[j] if j < len(self.joint_names) else f"joint {j}"
 
-    def check(self, q: np.ndarray, qd: np.ndarray, u: np.ndarray | None = None) -> str | None:
+    def reset(self) -> dict[str, Any]:
+        return {"stop": None}
+
+    def update(self, tick: int, inputs: Ports) -> dict[str, Any]:
+        q, qd, u = inputs["q"], inputs["qd"], inputs["u"]
         lo, hi, vmax = self._lo, self._hi, self._vmax
         for j, (x, v) in enumerate(zip(q.tolist(), qd.tolist(), strict=True)):
             if not (math.isfinite(x) and math.isfinite(v)):
-                return f"plant state is not finite ({self._name(j)})"
+                return {"stop": f"plant state is not finite ({self._name(j)})"}
             if x < lo[j] or x > hi[j]:
-                return f"position limit: {self._name(j)} = {x:.4g} outside [{lo[j]:.4g}, {hi[j]:.4g}]"
+                return {
+                    "stop": f"position limit: {self._name(j)} = {x:.4g} outside [{lo[j]:.4g}, {hi[j]:.4g}]"
+                }
             if abs(v) > vmax[j]:
-                return f"velocity limit: |{self._name(j)}'| = {abs(v):.4g} > {vmax[j]:.4g}"
+                return {"stop": f"velocity limit: |{self._name(j)}'| = {abs(v):.4g} > {vmax[j]:.4g}"}
         if self.stop_on_command_limit and u is not None and self.u_limits is not None:
             for j, x in enumerate(np.asarray(u).tolist()):
                 if not abs(x) <= self.u_limits[j]:
-                    return f"command limit: |u[{j}]| = {abs(x):.4g} > {self.u_limits[j]:.4g}"
-        return None
-
-
-# ---------------------------------------------------------------------------------------------- clock
-
-
-@dataclass
-class DeadlineClock:
-    """Counts controller calls over ``deadline_ns`` (2 ms); ``policy`` for a late result:
-
-    "hold": the late command is discarded, the actuator keeps the previous one;
-    "skip": the late command is applied, the next controller call is skipped (the loop catches up);
-    "log": only counted and logged, the late command is applied (deterministic emulation on a
-    loaded machine).
-    """
-
-    deadline_ns: int = TICK_NS
-    policy: str = "hold"
-    durations_ns: list[int] = field(default_factory=list)
-    misses: int = 0
-    skip_next: bool = False
-
-    def __post_init__(self) -> None:
-        if self.policy not in ("hold", "skip", "log"):
-            raise HilConfigError(f"deadline policy must be 'hold', 'skip' or 'log', got {self.policy!r}")
-
-    def record(self, duration_ns: int) -> bool:
-        """Log one call; True if it missed the deadline."""
-        self.durations_ns.append(duration_ns)
-        miss = duration_ns > self.deadline_ns
-        if miss:
-            self.misses += 1
-        return miss
-
-    def latency_us(self) -> dict[str, float]:
-        if not self.durations_ns:
-            return {"p50_us": float("nan"), "p99_us": float("nan"), "max_us": float("nan")}
-        d = np.asarray(self.durations_ns) * 1e-3
-        return {
-            "p50_us": float(np.percentile(d, 50)),
-            "p99_us": float(np.percentile(d, 99)),
-            "max_us": float(d.max()),
-        }
+                    return {"stop": f"command limit: |u[{j}]| = {abs(x):.4g} > {self.u_limits[j]:.4g}"}
+        return {"stop": None}

@@ -1,10 +1,13 @@
 """Controllers that take any :class:`sim.protocol.DynamicsModel` (analytic, sysid, DeLaN, FF-NN, Newton).
 
-Every controller sees what the real robot's driver sees -- a measured position ``q`` ``[n]`` and its
-time stamp (int ns) per sensor sample -- and estimates velocities with the online 50 s/(s+50)
-filter. ``step(stamp_ns, q) -> (u, tau_des)``: ``u`` ``[m]`` the command of the actuated joints
-(V for the Quanser amplifiers, N m for the WAM), ``tau_des`` ``[n]`` the desired generalised force.
-The controllers are deterministic: the same sample sequence gives bit-identical commands (replay).
+Every controller follows :class:`hil_emulator.protocol.Controller` (``reset()``, ``step``) and sees
+what the real robot's driver sees -- a measured position ``q`` ``[n]`` and its time stamp (int ns) per
+sensor sample -- and estimates velocities with the online 50 s/(s+50) filter (its own
+:class:`~hil_emulator.blocks.VelocityFilter` block). ``step(stamp_ns, q) -> (u, tau_des)``: ``u``
+``[m]`` the command of the actuated joints (V for the Quanser amplifiers, N m for the WAM), from
+``tau_des`` ``[n]`` (the desired generalised force) through the inverse of the nominal motor law
+(``motor``: a :class:`~hil_emulator.blocks.MotorLaw`, e.g. ``hardware.actuator.law``). The
+controllers are deterministic: the same sample sequence gives bit-identical commands (replay).
 """
 
 from __future__ import annotations
@@ -15,11 +18,22 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.linalg
 
-from hil_emulator.blocks import Actuator, VelocityFilter
+from hil_emulator.blocks import MotorLaw, VelocityFilter
 from hil_emulator.errors import EnergyNotAvailableError, HilConfigError
+from hil_emulator.mcap_io import TICK_NS
 
 WAM_KP = (200.0, 300.0, 100.0, 100.0)  # N m / rad (paper / IAS WAM setup)
 WAM_KD = (7.0, 15.0, 5.0, 2.5)  # N m s / rad
+
+
+def _motor(motor) -> MotorLaw:
+    """``motor`` if it is a :class:`MotorLaw` (a controller inverts the nominal law, not a block)."""
+    if not isinstance(motor, MotorLaw):
+        raise HilConfigError(
+            "a controller takes the nominal motor law (a MotorLaw, e.g. actuator.law), "
+            f"not {type(motor).__name__}"
+        )
+    return motor
 
 
 def wrap(a: float) -> float:
@@ -69,13 +83,13 @@ class InverseDynamicsController:
     """``tau = Kp (q_d - q) + Kd (qd_d - qd_hat) + model.inverse(q_d, qd_d, qdd_d)`` (PD + feed-forward).
 
     ``qd_hat`` from the velocity filter; the reference is evaluated at the sample's stamp (t = 0 at
-    the first sample); ``u = actuator.invert(tau, qd_hat)`` (``u = tau`` for a torque actuator).
+    the first sample); ``u = motor.invert(tau, qd_hat)`` (``u = tau`` for a torque actuator).
     """
 
     def __init__(
         self,
         model,
-        actuator: Actuator,
+        motor: MotorLaw,
         reference: CosineReference | None = None,
         kp=WAM_KP,
         kd=WAM_KD,
@@ -83,25 +97,26 @@ class InverseDynamicsController:
     ):
         self.model = model
         self.n = int(model.n_dof)
-        self.actuator = actuator
+        self.motor = _motor(motor)
         self.reference = reference if reference is not None else wam_reference()
         self.kp = np.broadcast_to(np.asarray(kp, dtype=np.float64), (self.n,)).copy()
         self.kd = np.broadcast_to(np.asarray(kd, dtype=np.float64), (self.n,)).copy()
         self.filter_omega = filter_omega
+        self.filter = VelocityFilter(self.n, filter_omega)
         self.reset()
 
     def reset(self) -> None:
-        self.filter = VelocityFilter(self.n, self.filter_omega)
+        self.filter.reset()
         self.t0: int | None = None
 
     def step(self, stamp_ns: int, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         if self.t0 is None:
             self.t0 = stamp_ns
-        qd_hat = self.filter.update(stamp_ns, q)
+        qd_hat = self.filter.update(stamp_ns // TICK_NS, {"stamp_ns": stamp_ns, "y": q})["v"]
         qr, qdr, qddr = self.reference((stamp_ns - self.t0) * 1e-9)
         ff = self.model.inverse(qr[None], qdr[None], qddr[None])[0]
         tau = self.kp * (qr - q) + self.kd * (qdr - qd_hat) + ff
-        return self.actuator.invert(tau, qd_hat), tau
+        return self.motor.invert(tau, qd_hat), tau
 
 
 # ---------------------------------------------------------------------------------------------- swing-up
@@ -166,28 +181,37 @@ class EnergySwingUpController:
     and ``H e_j = inverse(q, qd, e_j) - b`` from one batched ``inverse`` call (2 model calls per step).
     Near upright it switches to LQR on the model's linearisation there (``forward`` by central
     differences, continuous ARE): ``tau_a = -K [q_a, wrap(q_p - pi), qd_a, qd_p]``.
-    ``u = actuator.invert(tau, qd_hat)`` (the nominal motor law, V).
+    ``u = motor.invert(tau, qd_hat)`` (the nominal motor law, V).
 
-    Raises EnergyNotAvailableError at construction if ``model.energy`` does not work.
+    Raises EnergyNotAvailableError at construction if the model has no energy (no ``energy`` method,
+    or one that raises ``NotImplementedError``) or no usable potential; any other error propagates.
     """
 
-    def __init__(self, model, actuator: Actuator, gains: SwingUpGains, filter_omega: float = 50.0):
-        if int(model.n_dof) != 2 or tuple(actuator.joints) != (0,):
+    def __init__(self, model, motor: MotorLaw, gains: SwingUpGains, filter_omega: float = 50.0):
+        motor = _motor(motor)
+        if int(model.n_dof) != 2 or tuple(motor.joints) != (0,):
             raise HilConfigError("the energy swing-up needs a 2-DoF system with joint 0 actuated")
         self.model = model
-        self.actuator = actuator
+        self.motor = motor
         self.gains = gains
         self.filter_omega = filter_omega
+        self.filter = VelocityFilter(2, filter_omega)
+        energy = getattr(model, "energy", None)
+        if energy is None:
+            raise EnergyNotAvailableError(
+                f"energy not available: {type(model).__name__} has no energy(q, qd); "
+                "the energy swing-up needs E(q, qd)"
+            )
         try:
-            _, v = model.energy(np.array([[0.0, 0.0], [0.0, math.pi]]), np.zeros((2, 2)))
-            v = np.asarray(v, dtype=np.float64)
+            _, v = energy(np.array([[0.0, 0.0], [0.0, math.pi]]), np.zeros((2, 2)))
         except EnergyNotAvailableError:
             raise
-        except Exception as exc:
+        except NotImplementedError as exc:  # the protocol's way of saying "this model has no energy"
             raise EnergyNotAvailableError(
-                f"energy not available: {type(model).__name__}.energy failed ({type(exc).__name__}: {exc}); "
+                f"energy not available: {type(model).__name__}.energy is not implemented ({exc}); "
                 "the energy swing-up needs E(q, qd)"
-            ) from None
+            ) from exc
+        v = np.asarray(v, dtype=np.float64)
         if v.shape != (2,) or not np.isfinite(v).all() or v[1] <= v[0]:
             raise EnergyNotAvailableError(
                 f"energy not available: {type(model).__name__}.energy gives no usable potential "
@@ -234,7 +258,7 @@ class EnergySwingUpController:
         return (np.linalg.solve(R, B.T @ P))[0]
 
     def reset(self) -> None:
-        self.filter = VelocityFilter(2, self.filter_omega)
+        self.filter.reset()
         self.balancing = False
         self.mode_switches = 0
 
@@ -245,7 +269,7 @@ class EnergySwingUpController:
 
     def step(self, stamp_ns: int, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         g = self.gains
-        qd = self.filter.update(stamp_ns, q)
+        qd = self.filter.update(stamp_ns // TICK_NS, {"stamp_ns": stamp_ns, "y": q})["v"]
         qa, qp = q.tolist()
         va, vp = qd.tolist()
         err = wrap(qp - math.pi)
@@ -271,16 +295,16 @@ class EnergySwingUpController:
             a = -g.a_max * max(-1.0, min(1.0, g.k_energy * e)) * s - g.kp_pos * qa - g.kd_pos * va
             qdd_p = -(h10 * a + b1) / h11
             tau_a = h00 * a + h01 * qdd_p + b0
-        gu, gv = self.actuator._g
-        return np.array([(tau_a + gv * va) / gu]), np.array([tau_a, 0.0])
+        m = self.motor
+        return np.array([(tau_a + m.g_v * va) / m.g_u]), np.array([tau_a, 0.0])
 
 
 class ZeroController:
     """Commands zero (for tests of the plant and sensors)."""
 
-    def __init__(self, actuator: Actuator, n: int, u: np.ndarray | None = None):
-        self.actuator, self.n = actuator, n
-        self.u = np.zeros(len(actuator.joints)) if u is None else np.asarray(u, dtype=np.float64)
+    def __init__(self, motor: MotorLaw, n: int, u: np.ndarray | None = None):
+        self.motor, self.n = _motor(motor), n
+        self.u = np.zeros(len(self.motor.joints)) if u is None else np.asarray(u, dtype=np.float64)
 
     def reset(self) -> None:
         pass

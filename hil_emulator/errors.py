@@ -22,6 +22,18 @@ class HilConfigError(HilError, ValueError):
     """An impossible emulator/controller configuration (unknown name, wrong system, bad gain shape)."""
 
 
+class DeadlineHealthError(HilError):
+    """A run whose controller missed more deadlines than the allowed fraction (exit code 1: the run
+    happened and its recording is kept, but its result cannot be trusted)."""
+
+    exit_code = 1
+
+
+class ModelMismatchError(HilConfigError):
+    """A controller model for another robot: a checkpoint of another system or number of joints, or a
+    seed index the checkpoint does not have."""
+
+
 class EnergyNotAvailableError(HilError, _LearnersEnergyNotAvailable):
     """The controller needs E(q, qd) but the model cannot provide it (e.g. the FF-NN)."""
 

@@ -4,12 +4,20 @@ Format (standard MCAP, opens in Foxglove): JSON messages (``message_encoding="js
 schemas (``encoding="jsonschema"``); one channel per topic (:data:`TOPIC_SCHEMAS`); ``log_time`` in
 integer nanoseconds, ``tick * TICK_NS`` for emulator recordings.
 
-Crash safety: every chunk is *self-contained* -- it repeats the Schema and Channel records of the file
-before its messages -- and is written and flushed to the OS as soon as it spans ``chunk_ns`` of log
-time (100 ms by default), so a killed process loses at most the chunk in progress and any single
+Crash safety: the file is written under ``<path>.tmp`` (locked against a second writer) and renamed to
+``path`` only when it is finished (:class:`sim.outputs.PartialFile`), so ``path`` never holds a partial
+file and keeps its old contents until the new recording is complete. Every chunk is *self-contained*
+-- it repeats the Schema and Channel records of the file before its messages -- and is written and
+flushed to the OS as soon as it spans ``chunk_ns`` of log time (100 ms by default), so a killed
+process loses at most the chunk in progress, its ``<path>.tmp`` stays salvageable, and any single
 complete chunk can be decoded on its own. Chunks carry CRC-32s of their contents; a finished file also
 carries the data-section CRC (DataEnd) and the summary CRC (Footer), so any flipped byte in a finished
 file is detected.
+
+Metadata records (name -> {str: str}, e.g. the run's settings) follow the header, or come later
+(:meth:`McapLogWriter.add_metadata`, e.g. the run's result); a finished file indexes them with
+MetadataIndex records in its summary, so the official reader's ``iter_metadata()`` and Foxglove see
+them.
 
 Reading (:func:`read_mcap`) walks the records from the start, validates every CRC and field, and
 raises a specific :class:`~hil_emulator.errors.McapReadError` subclass naming the byte offset (and the
@@ -30,19 +38,16 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from mcap.data_stream import ReadDataStream, RecordBuilder
+from mcap.data_stream import ReadDataStream
 from mcap.records import (
     Channel,
     Chunk,
-    ChunkIndex,
     DataEnd,
     Footer,
     Header,
     Message,
     Metadata,
     Schema,
-    Statistics,
-    SummaryOffset,
 )
 
 from hil_emulator.errors import (
@@ -54,7 +59,6 @@ from hil_emulator.errors import (
     McapTimeOrderError,
     McapTruncatedError,
 )
-from sim.errors import NonFiniteError
 
 MAGIC = b"\x89MCAP0\r\n"
 TICK_NS = 2_000_000  # one 500 Hz control tick, ns
@@ -133,9 +137,18 @@ TOPIC_SCHEMAS: dict[str, tuple[str, dict]] = {
             "ControllerTiming",
             {
                 "tick": _TICK,
-                "duration_ns": {"type": "integer", "description": "controller call wall time, ns"},
+                "duration_ns": {
+                    "type": "integer",
+                    "description": "the call's time on the run's clock (modelled or measured), ns",
+                },
                 "deadline_miss": {"type": "boolean", "description": "duration > deadline"},
+                "modelled_ns": {
+                    "type": "integer",
+                    "description": "modelled compute time (virtual clock), ns",
+                },
+                "measured_ns": {"type": "integer", "description": "measured wall time of the call, ns"},
             },
+            ("tick", "duration_ns", "deadline_miss"),  # older recordings have no modelled/measured
         ),
     ),
     "/events": (
@@ -186,248 +199,14 @@ class McapLog:
         return self.messages.get(name, [])
 
 
-# ---------------------------------------------------------------------------------------------- writer
+def __getattr__(name: str):
+    """``McapLogWriter`` and ``json_floats`` live in :mod:`hil_emulator.mcap_writer` (imported lazily:
+    the writer imports this module's schemas and constants)."""
+    if name in ("McapLogWriter", "json_floats"):
+        from hil_emulator import mcap_writer
 
-
-class McapLogWriter:
-    """Writes JSON messages to an MCAP file chunk by chunk, flushing each chunk to the OS.
-
-    Parameters: ``path``; ``topics`` (topic -> (schema name, JSON schema), all registered up front);
-    ``chunk_ns``: a chunk is closed and flushed when a message arrives whose log time is
-    ``>= chunk_start + chunk_ns`` (default 100 ms); ``fsync``: also ``os.fsync`` after each chunk
-    (power-loss safety; off by default -- a killed process keeps everything flushed to the OS);
-    ``metadata``: name -> {str: str} records written right after the header.
-    """
-
-    def __init__(
-        self,
-        path: str | os.PathLike,
-        topics: dict[str, tuple[str, dict]] | None = None,
-        *,
-        chunk_ns: int = 50 * TICK_NS,
-        fsync: bool = False,
-        metadata: dict[str, dict[str, str]] | None = None,
-    ):
-        self.path = str(path)
-        self._f = open(self.path, "wb")  # noqa: SIM115 -- closed in close()
-        self._chunk_ns = int(chunk_ns)
-        self._fsync = fsync
-        self._crc = 0
-        self._pos = 0
-        self._schemas: list[Schema] = []
-        self._channels: list[Channel] = []
-        self._topic_ids: dict[str, int] = {}
-        self._chunk_indexes: list[ChunkIndex] = []
-        self._counts: dict[int, int] = {}
-        self._seq: dict[int, int] = {}
-        self._start_time: int | None = None
-        self._end_time = 0
-        self._closed = False
-        self._reset_chunk()
-        self._emit(MAGIC)
-        rb = RecordBuilder()
-        Header(profile=PROFILE, library=LIBRARY).write(rb)
-        for name, data in (metadata or {}).items():
-            Metadata(name=name, metadata={str(k): str(v) for k, v in data.items()}).write(rb)
-        for topic, (schema_name, schema) in (TOPIC_SCHEMAS if topics is None else topics).items():
-            sid = len(self._schemas) + 1
-            self._schemas.append(
-                Schema(id=sid, name=schema_name, encoding="jsonschema", data=json.dumps(schema).encode())
-            )
-            self._channels.append(
-                Channel(id=sid, topic=topic, message_encoding="json", schema_id=sid, metadata={})
-            )
-            self._topic_ids[topic] = sid
-            self._seq[sid] = 0
-        for rec in (*self._schemas, *self._channels):
-            rec.write(rb)
-        self._emit(rb.end())
-        self._prelude = self._prelude_bytes()
-        self._f.flush()
-
-    def _prelude_bytes(self) -> bytes:
-        rb = RecordBuilder()
-        for rec in (*self._schemas, *self._channels):
-            rec.write(rb)
-        return rb.end()
-
-    def _emit(self, data: bytes) -> None:
-        self._f.write(data)
-        self._crc = zlib.crc32(data, self._crc)
-        self._pos += len(data)
-
-    def _reset_chunk(self) -> None:
-        self._buf: list[bytes] = []
-        self._buf_len = 0
-        self._chunk_start: int | None = None
-        self._chunk_end = 0
-        self._chunk_index: dict[int, list[tuple[int, int]]] = {}
-
-    @property
-    def topics(self) -> list[str]:
-        return list(self._topic_ids)
-
-    def write(self, topic: str, log_time: int, payload: dict, publish_time: int | None = None) -> None:
-        """Append one message. ``payload`` must be JSON-serialisable and finite (else NonFiniteError)."""
-        try:
-            data = json.dumps(payload, allow_nan=False, separators=(",", ":")).encode()
-        except ValueError as exc:
-            raise NonFiniteError(f"non-finite value in message on {topic} at log_time {log_time}") from exc
-        self.write_raw(topic, log_time, data, publish_time)
-
-    def write_json(self, topic: str, log_time: int, text: str) -> None:
-        """Append a message whose JSON text the caller built (hot loop; see :func:`json_floats`)."""
-        self.write_raw(topic, log_time, text.encode())
-
-    def write_raw(self, topic: str, log_time: int, data: bytes, publish_time: int | None = None) -> None:
-        """Append one already-encoded message."""
-        cid = self._topic_ids[topic]
-        log_time = int(log_time)
-        if self._chunk_start is not None and log_time - self._chunk_start >= self._chunk_ns:
-            self.flush()
-        if self._chunk_start is None:
-            self._chunk_start = log_time
-            self._buf.append(self._prelude)
-            self._buf_len = len(self._prelude)
-        seq = self._seq[cid]
-        self._seq[cid] = seq + 1
-        pt = log_time if publish_time is None else int(publish_time)
-        self._chunk_index.setdefault(cid, []).append((log_time, self._buf_len))
-        rec = _MSG_HEAD.pack(_OP_MESSAGE, 22 + len(data), cid, seq, log_time, pt) + data
-        self._buf.append(rec)
-        self._buf_len += len(rec)
-        self._chunk_start = min(self._chunk_start, log_time)
-        self._chunk_end = max(self._chunk_end, log_time)
-        self._counts[cid] = self._counts.get(cid, 0) + 1
-        self._start_time = log_time if self._start_time is None else min(self._start_time, log_time)
-        self._end_time = max(self._end_time, log_time)
-
-    def flush(self) -> None:
-        """Close the chunk in progress (if any), write it and its message indexes, flush to the OS."""
-        if not self._chunk_index:
-            return
-        raw = b"".join(self._buf)
-        chunk = Chunk(
-            compression="",
-            data=raw,
-            message_start_time=self._chunk_start,
-            message_end_time=self._chunk_end,
-            uncompressed_crc=zlib.crc32(raw),
-            uncompressed_size=len(raw),
-        )
-        rb = RecordBuilder()
-        chunk.write(rb)
-        chunk_bytes = rb.end()
-        chunk_offset = self._pos
-        self._emit(chunk_bytes)
-        index_offsets = {}
-        parts = []
-        at = self._pos
-        for cid, entries in self._chunk_index.items():  # MessageIndex records, packed in one go
-            index_offsets[cid] = at
-            flat = [x for e in entries for x in e]
-            rec = struct.pack(
-                f"<BQHI{len(flat)}Q", _OP_MESSAGE_INDEX, 6 + 8 * len(flat), cid, 8 * len(flat), *flat
-            )
-            parts.append(rec)
-            at += len(rec)
-        idx_bytes = b"".join(parts)
-        self._emit(idx_bytes)
-        self._chunk_indexes.append(
-            ChunkIndex(
-                message_start_time=chunk.message_start_time,
-                message_end_time=chunk.message_end_time,
-                chunk_start_offset=chunk_offset,
-                chunk_length=len(chunk_bytes),
-                message_index_offsets=index_offsets,
-                message_index_length=len(idx_bytes),
-                compression="",
-                compressed_size=len(raw),
-                uncompressed_size=len(raw),
-            )
-        )
-        self._f.flush()
-        if self._fsync:
-            os.fsync(self._f.fileno())
-        self._reset_chunk()
-
-    def close(self) -> None:
-        """Write the last chunk, DataEnd (data-section CRC), the summary and the footer."""
-        if self._closed:
-            return
-        self.flush()
-        rb = RecordBuilder()
-        DataEnd(data_section_crc=self._crc).write(rb)
-        self._emit(rb.end())
-        summary_start = self._pos
-        sb = RecordBuilder()
-        offsets = []
-        groups = (
-            (_OP_SCHEMA, self._schemas),
-            (_OP_CHANNEL, self._channels),
-            (
-                _OP_STATISTICS,
-                [
-                    Statistics(
-                        attachment_count=0,
-                        channel_count=len(self._channels),
-                        channel_message_counts=dict(self._counts),
-                        chunk_count=len(self._chunk_indexes),
-                        message_count=sum(self._counts.values()),
-                        message_end_time=self._end_time,
-                        message_start_time=self._start_time or 0,
-                        metadata_count=0,
-                        schema_count=len(self._schemas),
-                    )
-                ],
-            ),
-            (_OP_CHUNK_INDEX, self._chunk_indexes),
-        )
-        for opcode, records in groups:
-            start = sb.count
-            for rec in records:
-                rec.write(sb)
-            offsets.append(
-                SummaryOffset(
-                    group_opcode=opcode, group_start=summary_start + start, group_length=sb.count - start
-                )
-            )
-        summary_offset_start = summary_start + sb.count
-        for off in offsets:
-            off.write(sb)
-        summary = sb.end()
-        crc = zlib.crc32(summary)
-        crc = zlib.crc32(struct.pack("<BQQQ", _OP_FOOTER, 20, summary_start, summary_offset_start), crc)
-        rb = RecordBuilder()
-        Footer(summary_start=summary_start, summary_offset_start=summary_offset_start, summary_crc=crc).write(
-            rb
-        )
-        self._f.write(summary + rb.end() + MAGIC)
-        self._f.flush()
-        self._f.close()
-        self._closed = True
-
-    def abort(self) -> None:
-        """Close the OS file without finishing it (simulates a killed recorder; used in tests)."""
-        self._f.close()
-        self._closed = True
-
-    def __enter__(self) -> McapLogWriter:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
-
-
-def json_floats(values) -> str:
-    """JSON array text of finite floats, exactly as ``json.dumps`` writes them (``float.__repr__``).
-
-    Raises NonFiniteError on NaN/inf. ``values``: a sequence of Python floats (use ``.tolist()``).
-    """
-    for v in values:
-        if not math.isfinite(v):
-            raise NonFiniteError(f"non-finite value {v!r} in a message")
-    return "[" + ",".join(map(repr, values)) + "]"
+        return getattr(mcap_writer, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 # ---------------------------------------------------------------------------------------------- parsing

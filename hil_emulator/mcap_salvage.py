@@ -1,7 +1,10 @@
 """Salvage of broken MCAP files: every intact chunk, found independently of the framing around it.
 
 Emulator chunks are self-contained (they repeat the schemas and channels), so any chunk whose CRC
-holds can be decoded on its own; :func:`salvage` rewrites them as a clean, finished file.
+holds can be decoded on its own; :func:`salvage` rewrites them as a clean, finished file. The
+Metadata records it can still frame -- after the header and between chunks, where a finished or a
+killed recording keeps them -- are copied to the output (so the run's settings survive, and a
+salvaged recording replays like the original).
 """
 
 from __future__ import annotations
@@ -12,7 +15,7 @@ import struct
 from dataclasses import dataclass
 from pathlib import Path
 
-from mcap.records import Channel, Schema
+from mcap.records import Channel, Metadata, Schema
 
 from hil_emulator.errors import McapCorruptError, McapReadError, McapTruncatedError
 from hil_emulator.mcap_io import (
@@ -26,11 +29,12 @@ from hil_emulator.mcap_io import (
     _OP_SCHEMA,
     _REC_HEAD,
     MAGIC,
-    McapLogWriter,
     _ChunkContent,
     _parse_chunk,
     _read_body,
 )
+from hil_emulator.mcap_writer import McapLogWriter
+from sim.outputs import partial_path
 
 # ---------------------------------------------------------------------------------------------- salvage
 
@@ -45,11 +49,13 @@ class SalvageReport:
     unrecovered_ranges: list[tuple[int, int]]
     messages_dropped_no_channel: int
     original_finished: bool
+    metadata_recovered: list[str]
 
     def as_dict(self) -> dict:
         return {
             "chunks_recovered": self.chunks_recovered,
             "messages_recovered": self.messages_recovered,
+            "metadata_recovered": self.metadata_recovered,
             "unrecovered_bytes": sum(b - a for a, b in self.unrecovered_ranges),
             "first_unrecovered_offset": self.unrecovered_ranges[0][0] if self.unrecovered_ranges else None,
             "messages_dropped_no_channel": self.messages_dropped_no_channel,
@@ -106,7 +112,8 @@ def salvage(in_path: str | os.PathLike, out_path: str | os.PathLike) -> SalvageR
             schemas.setdefault(k, v)
         for k, v in c.channels.items():
             channels.setdefault(k, v)
-    prelude_end = _scan_prelude(data, schemas, channels)
+    metadata: dict[str, dict[str, str]] = {}
+    prelude_end = _scan_prelude(data, schemas, channels, metadata)
     topics: dict[str, tuple[str, dict]] = {}
     for ch in sorted(channels.values(), key=lambda c: c.id):
         sc = schemas.get(ch.schema_id)
@@ -119,7 +126,12 @@ def salvage(in_path: str | os.PathLike, out_path: str | os.PathLike) -> SalvageR
     n_msgs = 0
     ranges = []
     cursor = prelude_end  # magic, header, metadata, schemas, channels: read, not lost
-    with McapLogWriter(out_path, topics) as w:
+    for c in chunks:  # metadata framed after a chunk's message indexes (written between chunks)
+        _skip_indexes(data, c.end, metadata)
+    # salvaging OUT.tmp (a killed recording of OUT) into OUT: write under another temporary name
+    out = Path(out_path)
+    other = out.with_name(f"{out.stem}.salvage{out.suffix}.tmp") if _same(partial_path(out), p) else None
+    with McapLogWriter(out_path, topics, metadata=metadata, partial=other) as w:
         for c in chunks:
             if c.offset > cursor:
                 ranges.append((cursor, c.offset))
@@ -138,23 +150,51 @@ def salvage(in_path: str | os.PathLike, out_path: str | os.PathLike) -> SalvageR
     if tail_end > cursor:
         ranges.append((cursor, tail_end))
     ranges = [(a, b) for a, b in ranges if b - a > 0]
-    return SalvageReport(len(chunks), n_msgs, [c.offset for c in chunks], ranges, dropped, finished)
+    return SalvageReport(
+        len(chunks), n_msgs, [c.offset for c in chunks], ranges, dropped, finished, sorted(metadata)
+    )
 
 
-def _skip_indexes(data: bytes, pos: int) -> int:
-    """Offset after the MessageIndex records that follow a chunk (indexes are rebuilt, not lost)."""
+def _same(a: Path, b: str) -> bool:
+    """Whether ``a`` and ``b`` name the same file (or the same path where one does not exist)."""
+    try:
+        return os.path.samefile(a, b)
+    except OSError:
+        return a.absolute() == Path(b).absolute()
+
+
+def _skip_indexes(data: bytes, pos: int, metadata: dict | None = None) -> int:
+    """Offset after the MessageIndex records that follow a chunk (indexes are rebuilt, not lost);
+    with ``metadata``, also read the Metadata records framed after them into it (offset not moved)."""
     n = len(data)
     while pos + 9 <= n:
         op, length = _REC_HEAD.unpack_from(data, pos)
         if op != _OP_MESSAGE_INDEX or length > n - pos - 9:
             break
         pos += 9 + length
+    if metadata is not None:
+        _read_metadata_run(data, pos, metadata)
     return pos
 
 
-def _scan_prelude(data: bytes, schemas: dict, channels: dict) -> int:
-    """Collect Schema/Channel records framed from the start of the file up to the first problem;
-    returns the offset where that stopped."""
+def _read_metadata_run(data: bytes, pos: int, metadata: dict) -> None:
+    """Read consecutive, well-framed Metadata records from ``pos`` into ``metadata`` (name -> dict)."""
+    n = len(data)
+    while pos + 9 <= n:
+        op, length = _REC_HEAD.unpack_from(data, pos)
+        if op != _OP_METADATA or length > n - pos - 9:
+            return
+        try:
+            md = _read_body(Metadata, data[pos + 9 : pos + 9 + length], pos, "metadata")
+        except McapReadError:
+            return
+        metadata[md.name] = dict(md.metadata)
+        pos += 9 + length
+
+
+def _scan_prelude(data: bytes, schemas: dict, channels: dict, metadata: dict) -> int:
+    """Collect Schema/Channel/Metadata records framed from the start of the file up to the first
+    problem; returns the offset where that stopped."""
     if not data.startswith(MAGIC):
         return 0
     pos = len(MAGIC)
@@ -171,7 +211,10 @@ def _scan_prelude(data: bytes, schemas: dict, channels: dict) -> int:
             elif op == _OP_CHANNEL:
                 c = _read_body(Channel, body, pos, "channel")
                 channels.setdefault(c.id, c)
-            elif op not in (_OP_HEADER, _OP_METADATA):
+            elif op == _OP_METADATA:
+                md = _read_body(Metadata, body, pos, "metadata")
+                metadata[md.name] = dict(md.metadata)
+            elif op != _OP_HEADER:
                 return pos
         except McapReadError:
             return pos

@@ -2,7 +2,8 @@
 
 from __future__ import annotations
 
-from sim.errors import DatasetError, DelanError
+from sim.errors import ArgumentError, DatasetError, DelanError
+from sim.errors import UnsupportedJointError as UnsupportedJointError  # raised by sim.kinematic_tree
 
 
 class UnknownModelError(DelanError, KeyError):
@@ -12,8 +13,8 @@ class UnknownModelError(DelanError, KeyError):
         return str(self.args[0]) if self.args else ""
 
 
-class ConfigError(DelanError, ValueError):
-    """An invalid training configuration (unknown key, bad value, unreadable TOML file)."""
+class ConfigError(ArgumentError):
+    """An invalid training configuration (unknown key, bad value or type, unreadable TOML file)."""
 
 
 class CheckpointError(DelanError):
@@ -21,7 +22,13 @@ class CheckpointError(DelanError):
 
 
 class DatasetMismatchError(DatasetError):
-    """A checkpoint resumed or evaluated on a data set other than the one it was trained on."""
+    """A checkpoint resumed or evaluated on a data set other than the one it was trained on, or on one
+    of another system or number of degrees of freedom."""
+
+
+class CheckpointMismatchError(ConfigError):
+    """A ``--resume`` whose configuration differs from the checkpoint's in a field that fixes the
+    model's architecture or the run (the message names the fields and both values)."""
 
 
 class NonFiniteLossError(DelanError, FloatingPointError):
@@ -46,7 +53,3 @@ class SingularHessianError(DelanError, FloatingPointError):
 
 class EnergyNotAvailableError(DelanError, NotImplementedError):
     """The model has no energy (the feed-forward baseline)."""
-
-
-class UnsupportedJointError(DelanError, ValueError):
-    """A robot model the sysid kinematic tree cannot describe (the message names the joint and its type)."""

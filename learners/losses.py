@@ -123,8 +123,10 @@ def multistep_loss(
     gradients (tested to 1e-10 in float64).
     """
     warp = getattr(model, "rollout_with_grad", None) if use_warp else None
-    out = warp(q0, v0, tau, dt, substeps) if warp is not None else None
-    q, v, ok = out if out is not None else rk4_rollout(model, q0, v0, tau, dt, substeps)
+    if warp is not None:
+        q, v, ok = warp(q0, v0, tau, dt, substeps)
+    else:
+        q, v, ok = rk4_rollout(model, q0, v0, tau, dt, substeps)
     vkey = "p" if model.coords == "p" else "qd"
     eq = torch.where(ok[:, :, 1:, None], q[:, :, 1:] - q_target, 0.0)
     ev = torch.where(ok[:, :, 1:, None], v[:, :, 1:] - v_target, 0.0)

@@ -3,9 +3,11 @@
 All functions take a :class:`learners.models.base.StackedModel` (S seeds evaluated at once) and
 numpy arrays ``[B, n]`` (or trajectories ``[B, T, n]``); per-seed results are ``[S]`` arrays.
 
-- nMSE: ``mean_{b, j} (x_hat - x)^2 / var_j(x)`` (per-joint variance of the target over the test set)
-  of the torque and of its components: inertial ``H qdd``, Coriolis/centrifugal ``c``, gravity ``g``;
-  components of black-box models come from f^-1 at structured points (see ``models.base``).
+- nMSE: ``mean_{b, j} (x_hat - x)^2 / var_j(x)`` (per-joint variance of the target over the test set,
+  floored: :func:`floored_variance`) of the torque and of its components: inertial ``H qdd``,
+  Coriolis/centrifugal ``c``, gravity ``g``; components of black-box models come from f^-1 at
+  structured points (see ``models.base``). :func:`tau_nmse` is the torque nMSE of any numpy
+  ``DynamicsModel``.
 - samples where a model's inverse is undefined (black-box Hamiltonian whose p(q, qd) did not converge)
   are excluded from the nMSEs and counted in ``inverse_invalid_frac``.
 - ``state_error``: nMSE of the forward model's acceleration qdd (the state derivative); samples where
@@ -27,6 +29,8 @@ from learners.losses import rk4_rollout
 from learners.models.base import StackedModel
 
 VPT_PRESETS = {"paper": 1e-2, "botev": 0.025}
+VAR_FLOOR = 1e-12  # absolute floor of a joint's target variance in the nMSE (SI units squared)
+PASSIVE_VAR_FLOOR = 1e-2  # relative variance floor for systems with a passive joint (floored_variance)
 
 
 def summarize(per_seed) -> dict:
@@ -38,14 +42,34 @@ def summarize(per_seed) -> dict:
     return {"mean": mean, "std": std, "per_seed": [float(x) if np.isfinite(x) else None for x in a]}
 
 
-def nmse(pred: np.ndarray, target: np.ndarray, valid: np.ndarray | None = None) -> np.ndarray:
-    """Per-seed nMSE: pred ``[S, B, n]``, target ``[B, n]`` -> ``[S]``."""
-    var = np.maximum(target.var(axis=0), 1e-12)
+def floored_variance(x: np.ndarray, rel_floor: float = 0.0) -> np.ndarray:
+    """Per-joint variance ``[n]`` of ``x [B, n]``, floored at ``max(VAR_FLOOR, rel_floor * max_j var_j)``.
+
+    ``rel_floor`` > 0 for a system with a passive joint, whose recorded torque is exactly zero
+    (``PASSIVE_VAR_FLOOR``): its error is then measured against the other joints' scale."""
+    var = np.var(np.asarray(x, dtype=np.float64), axis=0)
+    return np.maximum(var, max(VAR_FLOOR, rel_floor * float(var.max(initial=0.0))))
+
+
+def nmse(
+    pred: np.ndarray, target: np.ndarray, valid: np.ndarray | None = None, rel_floor: float = 0.0
+) -> np.ndarray:
+    """Per-seed nMSE: pred ``[S, B, n]``, target ``[B, n]`` -> ``[S]`` (variance floor:
+    :func:`floored_variance`)."""
+    var = floored_variance(target, rel_floor)
     err = (pred - target[None]) ** 2 / var
     if valid is None:
         return err.mean(axis=(1, 2))
     err = np.where(valid[..., None], err, 0.0)
     return err.sum(axis=(1, 2)) / np.maximum(valid.sum(axis=1) * target.shape[1], 1)
+
+
+def tau_nmse(model, arrays: dict[str, np.ndarray], rel_floor: float = 0.0) -> float:
+    """The torque nMSE (:func:`nmse`) of any numpy ``DynamicsModel`` (one seed, e.g. ``dynamics(k)``
+    of a learned model, an analytic model) on ``arrays`` ``{q, qd, qdd, tau}`` ``[B, n]``."""
+    q, qd, qdd, tau = (np.asarray(arrays[k], dtype=np.float64) for k in ("q", "qd", "qdd", "tau"))
+    pred = np.asarray(model.inverse(q, qd, qdd), dtype=np.float64)
+    return float(nmse(pred[None], tau, rel_floor=rel_floor)[0])
 
 
 def _np(x: torch.Tensor) -> np.ndarray:
@@ -115,8 +139,10 @@ def rollout(
         else:
             v0 = qd0t
         fast = getattr(model, "fast_rollout", None) if backend == "auto" else None
-        res = fast(q0t, v0, taut, dt, substeps) if fast is not None else None
-        q, v, ok = res if res is not None else rk4_rollout(model, q0t, v0, taut, dt, substeps)
+        if fast is not None:
+            q, v, ok = fast(q0t, v0, taut, dt, substeps)
+        else:
+            q, v, ok = rk4_rollout(model, q0t, v0, taut, dt, substeps)
         B, T1 = q.shape[1], q.shape[2]
         flat = lambda x: x.reshape(S, B * T1, -1)  # noqa: E731
         out = {"q": _np(q), "valid": _np(ok).astype(bool)}

@@ -11,11 +11,15 @@ Descriptions (anything with the interface of :class:`SystemIdentification`):
   first moment in the link frame, inertia about the joint axis), plus optionally one viscous
   coefficient per joint (N m s/rad). :func:`pendulum2_chain` gives the chain and nominal parameters that
   reproduce the paper's 2-link data (``/work/shared/data/README.md``: H11 = 1.372729 + cos q2, ...).
-- a kinematic tree read from a Newton model (:mod:`learners.sysid_tree`: revolute/prismatic joints,
-  10 parameters per body, armature and friction per joint), for the cart-pole, Furuta pendulum, WAM and
-  any robot file ``sim.load_system`` reads; theta0 = the model's nominal parameters.
+- a kinematic tree read from a Newton model (:class:`learners.sysid_tree.TreeRegressor` on
+  :mod:`sim.kinematic_tree`: revolute/prismatic/fixed joints, 10 parameters per body, armature,
+  viscous and Coulomb friction per joint; the regressor is sim's rigid-body one), for the cart-pole,
+  Furuta pendulum, WAM and any robot file ``sim.load_system`` reads; theta0 = the model's nominal
+  parameters. Its fitted model's numpy view (``dynamics(k)``) is sim's rigid-body model plus the
+  Coulomb term (fast enough for the 2 ms control loop).
 
-Fits:
+Fits (rows optionally weighted per joint, ``joint_weights``: ``"std"`` = 1 / std of the joint's torque
+in the fitted data, floored at :data:`JOINT_STD_FLOOR` of the largest, or fixed weights ``[n]``):
 - :meth:`SystemIdentification.fit_ridge`: ``theta* = theta0 + (A^T A + lambda^2 I)^-1 A^T (tau - A theta0)``
   (closed form, the paper's prior toward nominal parameters).
 - :meth:`SystemIdentification.fit_consistent`: physically consistent parameters by L-BFGS on the same
@@ -34,10 +38,12 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from learners.errors import ConfigError
 from learners.models.base import StackedModel
 from learners.nets import small_eigvalsh, small_solve
 
 PARAMS_PER_LINK = 4
+JOINT_STD_FLOOR = 1e-2  # "std" joint weights: a joint's torque std floored at this fraction of the largest
 
 
 @dataclass(frozen=True)
@@ -175,11 +181,15 @@ class SystemIdentification(StackedModel):
     """Linear-in-parameters rigid-body model; ``theta [S, P]`` (a copy per seed, fits are deterministic
     unless the seeds get different data).
 
-    ``description`` is a :class:`PlanarChain` or a :class:`learners.sysid_tree.KinematicTree`: anything
+    ``description`` is a :class:`PlanarChain` or a :class:`learners.sysid_tree.TreeRegressor`: anything
     with ``n_dof``, ``n_params``, ``config()``, ``inverse_dynamics(theta, q, qd, qdd)`` (torch, linear in
     theta, theta ``[..., P]`` broadcast against ``[..., n]``), ``regressor(q, qd, qdd) -> [B, n, P]``,
     ``potential(theta, q)`` and the consistent parametrisation ``consistent_init(theta0) -> (z0, ctx)``,
-    ``consistent_theta(z, ctx) -> theta``.
+    ``consistent_theta(z, ctx) -> theta``; optionally ``dynamics(theta) -> DynamicsModel``, the fast
+    numpy view that :meth:`dynamics` returns for one seed.
+
+    ``joint_weights``: ``None`` (every torque row alike), ``"std"`` or fixed weights ``[n]`` (module
+    docstring).
     """
 
     name = "sysid"
@@ -193,6 +203,7 @@ class SystemIdentification(StackedModel):
         dtype: torch.dtype = torch.float64,
         ridge: float = 1e-6,
         consistent: bool = False,
+        joint_weights: str | Sequence[float] | None = None,
     ):
         super().__init__(description.n_dof, seeds, dtype)
         self.description = description
@@ -205,19 +216,42 @@ class SystemIdentification(StackedModel):
         self.register_buffer("theta", theta0.expand(self.S, -1).clone())
         self.ridge = float(ridge)
         self.consistent = bool(consistent)
-        self.config = dict(ridge=ridge, consistent=consistent, **description.config())
+        if isinstance(joint_weights, str) and joint_weights != "std":
+            raise ConfigError(f"joint_weights must be None, 'std' or [n] weights, got {joint_weights!r}")
+        if joint_weights is not None and not isinstance(joint_weights, str):
+            joint_weights = [float(w) for w in joint_weights]
+            if len(joint_weights) != self.n_dof or not all(w > 0 for w in joint_weights):
+                raise ConfigError(f"joint_weights must be {self.n_dof} positive numbers, got {joint_weights}")
+        self.joint_weights = joint_weights
+        self.config = dict(
+            ridge=ridge, consistent=consistent, joint_weights=joint_weights, **description.config()
+        )
 
     # ---- fits ------------------------------------------------------------------------------
-    def _regressor(self, q, qd, qdd) -> np.ndarray:
-        return self.description.regressor(q, qd, qdd).reshape(-1, self.description.n_params)
+    def _weights(self, tau: np.ndarray) -> np.ndarray:
+        """Per-joint row weights ``[n]`` for the torques ``tau [B, n]``."""
+        if self.joint_weights is None:
+            return np.ones(self.n_dof)
+        if self.joint_weights == "std":
+            std = np.std(tau, axis=0)
+            return 1.0 / np.maximum(std, JOINT_STD_FLOOR * max(float(std.max()), 1e-300))
+        return np.asarray(self.joint_weights, dtype=np.float64)
+
+    def _weighted(self, q, qd, qdd, tau) -> tuple[np.ndarray, np.ndarray]:
+        """The regressor ``[B n, P]`` and the torques ``[B n]``, rows weighted per joint."""
+        tau = np.asarray(tau, dtype=np.float64)
+        w = self._weights(tau.reshape(-1, self.n_dof))
+        A = self.description.regressor(q, qd, qdd) * w[:, None]
+        return A.reshape(-1, self.description.n_params), (tau * w).reshape(-1)
 
     def fit_ridge(self, q, qd, qdd, tau, ridge: float | None = None) -> np.ndarray:
         """Ridge regression toward theta0, ``theta0 + (A^T A + lambda^2 I)^-1 A^T (tau - A theta0)``,
         solved as the equivalent stacked least-squares problem ``[A; lambda I] d = [tau - A theta0; 0]``
-        (SVD; better conditioned than the normal equations); sets and returns theta [P]."""
+        (SVD; better conditioned than the normal equations), rows weighted per joint; sets and returns
+        theta [P]."""
         lam = self.ridge if ridge is None else float(ridge)
-        A = self._regressor(q, qd, qdd)
-        theta = self._ridge_solve(A, np.asarray(tau, dtype=np.float64).reshape(-1), lam)
+        A, y = self._weighted(q, qd, qdd, tau)
+        theta = self._ridge_solve(A, y, lam)
         self.theta.copy_(torch.as_tensor(theta, dtype=self.dtype).expand(self.S, -1))
         return theta
 
@@ -248,8 +282,7 @@ class SystemIdentification(StackedModel):
         """
         lam = self.ridge if ridge is None else float(ridge)
         desc = self.description
-        A = self._regressor(q, qd, qdd)
-        y = np.asarray(tau, dtype=np.float64).reshape(-1)
+        A, y = self._weighted(q, qd, qdd, tau)
         scale = 1.0 / max(float(y.var()), 1e-12) / len(y)
         # |A th - y|^2 = |R th - Q^T y|^2 + const (A = QR): the objective on a P x P system
         Q, R = np.linalg.qr(A)
@@ -295,6 +328,17 @@ class SystemIdentification(StackedModel):
         return self.fit_consistent(*args) if self.consistent else self.fit_ridge(*args)
 
     # ---- dynamics ---------------------------------------------------------------------------
+    def dynamics(self, seed_index: int | None = None):
+        """A numpy DynamicsModel: for one seed the description's own view of its parameters where it
+        has one (a tree: sim's rigid-body model plus the Coulomb term; a snapshot of theta), else
+        the generic views of :meth:`learners.models.base.StackedModel.dynamics`."""
+        view = getattr(self.description, "dynamics", None)
+        if seed_index is None or view is None:
+            return super().dynamics(seed_index)
+        if not -self.S <= seed_index < self.S:
+            raise IndexError(f"seed index {seed_index} out of range for {self.S} seeds")
+        return view(self.theta[seed_index].double().numpy())
+
     def _id(self, q, qd, qdd):
         q, qd, qdd = self._t(q), self._t(qd), self._t(qdd)
         return self.description.inverse_dynamics(self.theta[:, None, :], q, qd, qdd)

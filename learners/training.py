@@ -11,8 +11,11 @@ Defaults follow the paper's hyper-parameter table (:data:`SYSTEM_DEFAULTS`); any
 Optional extras: a learning-rate schedule (``lr_schedule``: cosine or exponential decay to ``lr_min``,
 a pure function of the epoch), a full-batch refinement of ``refine_iters`` stacked L-BFGS iterations
 after the Adam epochs (:mod:`learners.lbfgs`; seeds stay independent, its state is checkpointed),
-and friction / actuator models around the physics model (``friction``, ``actuator``;
-:mod:`learners.models.actuation`, whose black-box actuator penalty is added to the loss).
+and friction / actuator models and a torque scale around the physics model (``friction``,
+``actuator``, ``tau_scale``; :mod:`learners.models.actuation`, whose black-box actuator penalty is added
+to the loss). ``tau_var_floor`` floors the per-joint torque variance of the inverse loss's weights
+relative to the largest joint's (a passive joint's recorded torque is exactly zero: without a floor
+its residual would dominate the loss).
 """
 
 from __future__ import annotations
@@ -26,14 +29,31 @@ import numpy as np
 import torch
 
 from learners.checkpoint import dataset_hash, load_checkpoint, save_checkpoint
-from learners.errors import ConfigError, DatasetMismatchError, NonFiniteLossError
+from learners.errors import (
+    CheckpointError,
+    CheckpointMismatchError,
+    ConfigError,
+    DatasetMismatchError,
+    NonFiniteLossError,
+)
 from learners.lbfgs import StackedLBFGS
 from learners.losses import LOSSES, compute_loss, inverse_weights
+from learners.metrics import floored_variance
 from learners.models.base import StackedModel
 from learners.registry import MODEL_NAMES, build_model
+from sim.errors import DatasetError
 
 DATA_SEED_OFFSET = 7_919_000
 LR_SCHEDULES = ("constant", "cosine", "exponential")
+ACTUATORS = ("whitebox", "blackbox")
+FRICTION_TERMS = ("viscous", "coulomb", "stiction", "stribeck")
+MAX_SEED = 2**32 - 1  # seeds are 0..MAX_SEED (numpy and torch generators accept them all)
+DATA_ABS_MAX = 1e12  # largest |value| accepted in training data (SI units; float32 squares stay finite)
+# fields a resumed run must share with its checkpoint: they fix the model's function and weights' shapes
+RESUME_FIXED = (
+    "model", "system", "seeds", "width", "depth", "activation", "dtype", "alpha", "eps", "continuous",
+    "friction", "friction_v_eps", "friction_sign", "actuator", "tau_scale", "consistent",
+)  # fmt: skip
 
 # The paper's Table (hyper-parameters of DeLaN per system); lr 1e-4, weight decay 1e-5, Adam for all.
 SYSTEM_DEFAULTS: dict[str, dict] = {
@@ -76,12 +96,17 @@ class TrainConfig:
     progress: bool = True
     friction: list[str] = field(default_factory=list)  # viscous, coulomb, stiction, stribeck (learnable)
     friction_v_eps: float = 1e-2  # smoothing velocity of the Coulomb/stiction sign (rad/s or m/s)
+    friction_sign: str = "tanh"  # its shape: tanh, or tanh3 (zero slope at rest; actuation.smooth_sign)
+    friction_init: float = 1e-2  # initial value of every learned friction coefficient (model units)
+    tau_scale: float = 1.0  # N m per model force unit of a physics model (actuation); 0: from the data
+    tau_var_floor: float = 0.0  # inverse-loss weight of joint j: 1 / max(var_j(tau), floor max_k var_k)
     actuator: str = "whitebox"  # whitebox: u = tau_rb + f; blackbox: G(q) u = tau_rb + f
     actuator_penalty: float = 1e-2  # weight of |G - I|^2 (blackbox actuator)
     ridge: float = 1e-6  # sysid
     consistent: bool = False  # sysid: physically consistent fit
 
     def __post_init__(self) -> None:
+        self._check_types()
         if self.model not in MODEL_NAMES:
             raise ConfigError(f"unknown model {self.model!r}; known: {', '.join(MODEL_NAMES)}")
         if isinstance(self.friction, str):
@@ -103,6 +128,62 @@ class TrainConfig:
         for k in (*ints, "refine_samples"):
             if int(getattr(self, k)) < (0 if k in ("epochs", "refine_iters", "refine_samples") else 1):
                 raise ConfigError(f"{k} must be positive, got {getattr(self, k)}")
+        self._check_values()
+
+    def _check_values(self) -> None:
+        """Ranges, finiteness and names of every field (called by ``__post_init__``)."""
+        from learners.nets import ACTIVATIONS
+
+        bad_seeds = [s for s in self.seeds if not 0 <= s <= MAX_SEED]
+        if bad_seeds:
+            raise ConfigError(f"seeds must be in 0..{MAX_SEED}, got {bad_seeds}")
+        if self.activation not in ACTIVATIONS:
+            raise ConfigError(f"unknown activation {self.activation!r}; known: {', '.join(ACTIVATIONS)}")
+        if self.actuator not in ACTUATORS:
+            raise ConfigError(f"unknown actuator {self.actuator!r}; known: {', '.join(ACTUATORS)}")
+        unknown = [t for t in self.friction if t not in FRICTION_TERMS]
+        if unknown:
+            raise ConfigError(f"unknown friction term(s) {unknown}; known: {', '.join(FRICTION_TERMS)}")
+        from learners.models.actuation import SMOOTH_SIGNS
+
+        if self.friction_sign not in SMOOTH_SIGNS:
+            known = ", ".join(SMOOTH_SIGNS)
+            raise ConfigError(f"unknown friction_sign {self.friction_sign!r}; known: {known}")
+        positive = ("lr", "lr_min", "alpha", "eps", "friction_v_eps", "friction_init")
+        non_negative = ("weight_decay", "dt", "actuator_penalty", "ridge", "tau_scale", "tau_var_floor")
+        for k in (*positive, *non_negative):
+            v = getattr(self, k)
+            if not math.isfinite(v) or v < 0 or (k in positive and v == 0):
+                need = "a positive" if k in positive else "a non-negative"
+                raise ConfigError(f"{k} must be {need} finite number, got {v}")
+        for k in ("val_every", "patience", "checkpoint_every"):
+            if getattr(self, k) < 0:
+                raise ConfigError(f"{k} must be >= 0, got {getattr(self, k)}")
+        for k in ("multistep_k", "substeps"):
+            if getattr(self, k) < 1:
+                raise ConfigError(f"{k} must be >= 1, got {getattr(self, k)}")
+        if self.continuous is not None and not all(isinstance(c, bool) for c in self.continuous):
+            raise ConfigError(f"continuous must be a list of booleans, got {self.continuous!r}")
+
+    def _check_types(self) -> None:
+        """Each field of the type its annotation names (a TOML file or a caller may give any value);
+        an int is accepted for a float field. Raises ConfigError naming the field."""
+        for f in fields(self):
+            value = getattr(self, f.name)
+            kind = f.type if isinstance(f.type, str) else getattr(f.type, "__name__", str(f.type))
+            if kind.endswith("| None") and value is None:
+                continue
+            base = kind.removesuffix(" | None")
+            if f.name == "friction" and isinstance(value, str):
+                continue  # a comma-separated list, split below
+            if f.name == "seeds" and _is_int(value):
+                continue  # N seeds 0..N-1
+            if not _type_ok(value, base):
+                raise ConfigError(f"{f.name} must be of type {kind}, got {value!r}")
+            if base == "float":
+                setattr(self, f.name, float(value))
+            elif base.startswith("list"):
+                setattr(self, f.name, list(value))
 
     @property
     def torch_dtype(self) -> torch.dtype:
@@ -116,6 +197,49 @@ class TrainConfig:
         if self.lr_schedule == "cosine":
             return self.lr_min + 0.5 * (self.lr - self.lr_min) * (1.0 + math.cos(math.pi * frac))
         return self.lr * (self.lr_min / self.lr) ** frac
+
+
+def _is_int(v) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def _type_ok(value, kind: str) -> bool:
+    """Whether ``value`` is of the annotation ``kind`` (int, float, str, bool, list[int|bool|str])."""
+    if kind.startswith("list["):
+        item = kind.removeprefix("list[").removesuffix("]")
+        return isinstance(value, list | tuple) and all(_type_ok(x, item) for x in value)
+    if kind == "int":
+        return _is_int(value)
+    if kind == "float":
+        return _is_int(value) or isinstance(value, float)
+    return isinstance(value, {"str": str, "bool": bool}[kind])
+
+
+def check_training_data(arrays: dict[str, np.ndarray], source: str = "training data") -> None:
+    """Every 2-D array floating point, finite and within ``±DATA_ABS_MAX``, all with the same
+    number of samples N >= 1 and DoF; raises DatasetError naming the array and the first bad index."""
+    shapes = {}
+    for key, value in arrays.items():
+        a = np.asarray(value)
+        if a.ndim != 2:
+            continue
+        if a.dtype.kind != "f":
+            raise DatasetError(f"{source}: {key!r} must be floating point, got dtype {a.dtype}")
+        bad = ~(np.abs(a) <= DATA_ABS_MAX)  # NaN fails the comparison too
+        if bad.any():
+            idx = [int(i) for i in np.argwhere(bad)[0]]
+            raise DatasetError(
+                f"{source}: {key!r} holds {a[tuple(idx)]!r} at index {idx}; values must be finite "
+                f"and within ±{DATA_ABS_MAX:g} (SI units)"
+            )
+        shapes[key] = a.shape
+    if "q" not in shapes:
+        raise DatasetError(f"{source}: no 'q' array of shape [N, n]")
+    if shapes["q"][0] == 0:
+        raise DatasetError(f"{source}: no samples")
+    odd = {k: list(v) for k, v in shapes.items() if v != shapes["q"]}
+    if odd:
+        raise DatasetError(f"{source}: arrays {odd} do not match q's shape {list(shapes['q'])}")
 
 
 def make_config(system: str = "pendulum2", toml_path: str | Path | None = None, **overrides) -> TrainConfig:
@@ -157,12 +281,18 @@ def build_from_config(cfg: TrainConfig, n_dof: int) -> StackedModel:
         ridge=cfg.ridge,
         consistent=cfg.consistent,
     )
-    if not cfg.friction and cfg.actuator == "whitebox":
+    if not cfg.friction and cfg.actuator == "whitebox" and cfg.tau_scale == 1.0:
         return model
     from learners.models.actuation import FrictionConfig, wrap_model
 
-    friction = FrictionConfig.from_terms(cfg.friction, v_eps=cfg.friction_v_eps) if cfg.friction else None
-    return wrap_model(model, friction, cfg.actuator, actuator_penalty=cfg.actuator_penalty)
+    friction = None
+    if cfg.friction:
+        opts = {f"init_{k}": cfg.friction_init for k in ("viscous", "coulomb", "stiction")}
+        opts.update(v_eps=cfg.friction_v_eps, sign=cfg.friction_sign)
+        friction = FrictionConfig.from_terms(cfg.friction, **opts)
+    return wrap_model(
+        model, friction, cfg.actuator, actuator_penalty=cfg.actuator_penalty, tau_scale=cfg.tau_scale
+    )
 
 
 class Trainer:
@@ -186,6 +316,11 @@ class Trainer:
         self.val_np = (
             None if val is None else {k: np.asarray(v) for k, v in val.items() if np.asarray(v).ndim == 2}
         )
+        check_training_data(self.train_np, "training data")
+        if self.val_np is not None:
+            check_training_data(self.val_np, "validation data")
+            if self.val_np["q"].shape[1] != self.train_np["q"].shape[1]:
+                raise DatasetError("validation data have another number of DoF than the training data")
         n_dof = self.train_np["q"].shape[1]
         self.model = model if model is not None else build_from_config(cfg, n_dof)
         self.model.fit_scales(self.train_np)
@@ -196,7 +331,10 @@ class Trainer:
         self.val_t = (
             None if self.val_np is None else {k: torch.as_tensor(v, dtype=dt) for k, v in self.val_np.items()}
         )
-        self.weights = {k: torch.as_tensor(v, dtype=dt) for k, v in inverse_weights(self.train_np).items()}
+        weights = inverse_weights(self.train_np)
+        if cfg.tau_var_floor > 0 and "tau" in self.train_np:  # e.g. a passive joint's zero torque
+            weights["tau"] = 1.0 / floored_variance(self.train_np["tau"], cfg.tau_var_floor)
+        self.weights = {k: torch.as_tensor(v, dtype=dt) for k, v in weights.items()}
         if cfg.loss == "multistep":
             if cfg.dt <= 0:
                 raise ConfigError("the multistep loss needs the data's sample period: set dt > 0")
@@ -243,7 +381,20 @@ class Trainer:
                 f"checkpoint {path} holds model {ck['config']['model']} seeds {ck['config']['seeds']}, "
                 f"not {self.cfg.model} seeds {self.cfg.seeds}"
             )
-        self.model.load_state_dict(ck["model_state"])
+        ours = asdict(self.cfg)
+        differ = [k for k in RESUME_FIXED if k in ck["config"] and ck["config"][k] != ours[k]]
+        if differ:
+            both = ", ".join(f"{k}={ck['config'][k]!r} (now {ours[k]!r})" for k in differ)
+            raise CheckpointMismatchError(
+                f"checkpoint {path} was trained with {both}; resume with the checkpoint's values "
+                "or start a new run"
+            )
+        try:
+            self.model.load_state_dict(ck["model_state"])
+        except (RuntimeError, KeyError) as exc:
+            raise CheckpointError(
+                f"checkpoint {path} does not fit the model: {str(exc).splitlines()[0]}"
+            ) from None
         if self.optimizer is not None:
             self.optimizer.load_state_dict(ck["optimizer_state"])
         for g, s in zip(self.data_gens, ck["rng_states"], strict=True):
@@ -442,7 +593,10 @@ class Trainer:
 def load_trained(path: str | Path, expected_dataset_hash: str | None = None) -> tuple[StackedModel, dict]:
     """Rebuild the model stored in a checkpoint; returns ``(model, checkpoint dict)``."""
     ck = load_checkpoint(path, expected_dataset_hash)
-    cfg = TrainConfig(**ck["config"])
-    model = build_from_config(cfg, int(ck["n_dof"]))
-    model.load_state_dict(ck["model_state"])
+    try:
+        cfg = TrainConfig(**ck["config"])
+        model = build_from_config(cfg, int(ck["n_dof"]))
+        model.load_state_dict(ck["model_state"])
+    except (TypeError, KeyError, RuntimeError, ConfigError) as exc:
+        raise CheckpointError(f"checkpoint {path} cannot be rebuilt: {str(exc).splitlines()[0]}") from None
     return model, ck

@@ -3,17 +3,75 @@
 Entry point: :func:`load_system` (``"pendulum2"``, ``"cartpole"``, ``"furuta"``, ``"wam4"``, or a
 URDF/MJCF path). The returned :class:`~sim.newton_system.NewtonSystem` implements the
 :class:`~sim.protocol.DynamicsModel` protocol on numpy arrays with a leading batch axis.
+
+The names of ``__all__`` are the package's front door. ``import sim`` is light (numpy): Newton and
+Warp load with the first :func:`load_system`, scipy with the first generator; each exported name's
+module is imported on first access (PEP 562).
 """
 
 from __future__ import annotations
 
+import importlib
 from pathlib import Path
+from typing import Any
 
-from sim.errors import RobotFileError, UnknownSystemError
+from sim.errors import (
+    DatasetError,
+    DelanError,
+    DivergenceError,
+    NonFiniteError,
+    RobotFileError,
+    ShapeError,
+    UnknownSystemError,
+)
 from sim.protocol import DynamicsModel
 from sim.robots import ROBOTS, RobotSpec
 
-__all__ = ["DynamicsModel", "ROBOTS", "RobotSpec", "known_systems", "load_system"]
+_LAZY = {  # submodule: the names it exports, imported on first access
+    "analytic": ("ClosedFormModel", "analytic_model"),
+    "datasets": ("Dataset", "dataset_info", "load_dataset", "save_dataset"),
+    "generators": (
+        "character",
+        "generate",
+        "label_samples",
+        "release",
+        "torque_profile",
+        "uniform",
+        "uniform_test_trajectories",
+    ),
+    "integrate": ("rk4_step", "rollout_rk4"),
+    "newton_system": ("NewtonSystem",),
+    "rigid_body": ("RigidBodyModel", "rigid_body_model"),
+}
+_ORIGIN = {name: module for module, names in _LAZY.items() for name in names}
+
+__all__ = [
+    "DatasetError",
+    "DelanError",
+    "DivergenceError",
+    "DynamicsModel",
+    "NonFiniteError",
+    "ROBOTS",
+    "RobotFileError",
+    "RobotSpec",
+    "ShapeError",
+    "UnknownSystemError",
+    "known_systems",
+    "load_system",
+]
+__all__ += sorted(_ORIGIN)
+
+
+def __getattr__(name: str) -> Any:
+    if name not in _ORIGIN:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(importlib.import_module(f"{__name__}.{_ORIGIN[name]}"), name)
+    globals()[name] = value  # later look-ups skip __getattr__
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted({*globals(), *__all__})
 
 
 def known_systems() -> list[str]:

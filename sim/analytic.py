@@ -2,9 +2,14 @@
 
 Each model gives H(q), its partial derivatives dH/dq and V(q), g(q) = dV/dq in closed form; the
 Coriolis vector follows from the Christoffel symbols,
-``c_i = Σ_jk (∂H_ij/∂q_k - ½ ∂H_jk/∂q_i) qd_j qd_k``. These are independent of Newton (the tests
-check that Newton agrees) and cheap enough for a per-tick plant or controller model (a few µs).
-Geometry and parameters are those of :mod:`sim.robots`.
+``c_i = Σ_jk (∂H_ij/∂q_k - ½ ∂H_jk/∂q_i) qd_j qd_k``. Geometry and parameters are those of
+:mod:`sim.robots`, in float64.
+
+These are the independent reference of the 2-DoF robots: derived by hand, not from Newton's model
+or the kinematic tree, so the tests check both Newton and :mod:`sim.rigid_body` (the robot's one
+rigid-body dynamics, the emulator's plant) against them, the latter exactly when given the same
+float64 constants. They also give what the tree does not: dH/dq in closed form (the data sets' Hdot
+qd labels) and the ``analytic`` nominal model of the controllers.
 """
 
 from __future__ import annotations

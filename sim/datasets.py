@@ -12,9 +12,8 @@ SHA-256 of the ``.npz`` (so a checkpoint can name the exact data it was trained 
 from __future__ import annotations
 
 import hashlib
+import io
 import json
-import os
-import tempfile
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
@@ -22,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from sim.errors import DatasetError
+from sim.outputs import atomic_write
 
 FORMAT = "delan-dataset/1"
 REQUIRED_ARRAYS = ("q", "qd", "qdd", "tau")
@@ -109,26 +109,23 @@ def validate_arrays(arrays: dict[str, np.ndarray], source: str = "data set") -> 
 
 
 def save_dataset(path: str | Path, arrays: dict[str, np.ndarray], meta: dict) -> Path:
-    """Validate and write ``path`` (``.npz``) and its JSON sidecar, each atomically. Returns the path."""
+    """Validate and write ``path`` (must end in ``.npz``) and its JSON sidecar. Returns the path.
+
+    Both files are written in full under temporary names beside their targets before either is
+    renamed into place (:func:`sim.outputs.atomic_write`): a failed write leaves the old pair as it
+    was (a crash between the two renames leaves a pair whose sha256 disagrees, which
+    :func:`load_dataset` reports). Raises DatasetError (bad arrays or metadata) or OutputError.
+    """
     path = Path(path)
-    if path.suffix != ".npz":
-        path = path.with_suffix(".npz")
+    if path.suffix.lower() != ".npz":
+        raise DatasetError(f"{path}: a data set file must end in .npz")
     validate_arrays(arrays, str(path))
     missing = [k for k in REQUIRED_META if k not in meta]
     if missing:
         raise DatasetError(f"{path}: metadata is missing {missing}")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".npz.tmp")
-    os.close(fd)
-    try:
-        with open(tmp, "wb") as f:  # a file object: np.savez would append ".npz" to a name
-            np.savez(f, **{k: np.asarray(v) for k, v in arrays.items()})
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+    buf = io.BytesIO()
+    np.savez(buf, **{k: np.asarray(v) for k, v in arrays.items()})
+    payload = buf.getvalue()
     q = np.asarray(arrays["q"])
     full = {
         "format": FORMAT,
@@ -136,12 +133,12 @@ def save_dataset(path: str | Path, arrays: dict[str, np.ndarray], meta: dict) ->
         "n_samples": int(q.shape[0]),
         "n_dof": int(q.shape[1]),
         "arrays": {k: list(np.shape(v)) for k, v in arrays.items()},
-        "sha256": _sha256(path),
+        "sha256": hashlib.sha256(payload).hexdigest(),
     }
-    side = _sidecar(path)
-    tmp_side = side.with_suffix(".json.tmp")
-    tmp_side.write_text(json.dumps(full, indent=2, default=_json_default))
-    os.replace(tmp_side, side)
+    text = json.dumps(full, indent=2, default=_json_default)
+    with atomic_write(_sidecar(path)) as side, atomic_write(path) as f:
+        side.write(text.encode())
+        f.write(payload)  # the .npz is renamed into place first, then its sidecar
     return path
 
 
@@ -153,6 +150,37 @@ def _json_default(obj):
     raise TypeError(f"not JSON serialisable: {type(obj).__name__}")
 
 
+# sidecar field -> accepted JSON types (None: null allowed)
+_SIDECAR_TYPES: dict[str, tuple] = {
+    "format": (str,),
+    "system": (str,),
+    "dt": (int, float, type(None)),
+    "generator": (str,),
+    "seed": (int, type(None)),
+    "split": (str,),
+    "units": (dict,),
+    "n_dof": (int,),
+    "n_samples": (int,),
+    "sha256": (str,),
+}
+
+
+def check_sidecar(meta, source: str) -> None:
+    """Check the decoded JSON of a sidecar: an object of format :data:`FORMAT` with the required
+    fields, each of its JSON type; raise :class:`DatasetError` naming the first problem."""
+    if not isinstance(meta, dict):
+        raise DatasetError(f"{source}: the sidecar must hold a JSON object, not {type(meta).__name__}")
+    if meta.get("format") != FORMAT:
+        raise DatasetError(f"{source}: not a {FORMAT} sidecar (format={meta.get('format')!r})")
+    missing = [k for k in (*REQUIRED_META, "n_dof", "n_samples", "sha256") if k not in meta]
+    if missing:
+        raise DatasetError(f"{source}: metadata is missing {missing}")
+    for key, types in _SIDECAR_TYPES.items():
+        value = meta[key]
+        if not isinstance(value, types) or (isinstance(value, bool) and bool not in types):
+            raise DatasetError(f"{source}: metadata field {key!r} has the wrong type ({value!r})")
+
+
 def load_dataset(path: str | Path) -> Dataset:
     """Load and check a data set written by :func:`save_dataset`.
 
@@ -160,6 +188,8 @@ def load_dataset(path: str | Path) -> Dataset:
         DatasetError: file or sidecar missing, unreadable or inconsistent (hash, shapes, system, NaN).
     """
     path = Path(path)
+    if path.suffix.lower() == ".json":
+        raise DatasetError(f"{path}: that is a sidecar; pass its data set {path.with_suffix('.npz').name}")
     if not path.is_file():
         raise DatasetError(f"{path}: data set file not found")
     side = _sidecar(path)
@@ -169,12 +199,10 @@ def load_dataset(path: str | Path) -> Dataset:
         meta = json.loads(side.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise DatasetError(f"{side}: sidecar is not valid JSON ({exc})") from exc
-    if not isinstance(meta, dict) or meta.get("format") != FORMAT:
-        raise DatasetError(f"{side}: not a {FORMAT} sidecar (format={meta.get('format')!r})")
-    missing = [k for k in REQUIRED_META if k not in meta]
-    if missing:
-        raise DatasetError(f"{side}: metadata is missing {missing}")
-    if meta.get("sha256") != _sha256(path):
+    except OSError as exc:
+        raise DatasetError(f"{side}: cannot read the sidecar ({exc.strerror or exc})") from None
+    check_sidecar(meta, str(side))
+    if meta["sha256"] != _sha256(path):
         raise DatasetError(f"{path}: contents do not match the sidecar's sha256 (file changed or truncated)")
     try:
         with np.load(path, allow_pickle=False) as f:
@@ -182,9 +210,10 @@ def load_dataset(path: str | Path) -> Dataset:
     except Exception as exc:  # zipfile/numpy raise several kinds for a damaged archive
         raise DatasetError(f"{path}: cannot read the .npz archive ({type(exc).__name__}: {exc})") from exc
     validate_arrays(arrays, str(path))
-    if arrays["q"].shape[1] != meta.get("n_dof"):
+    if arrays["q"].shape[1] != meta["n_dof"] or arrays["q"].shape[0] != meta["n_samples"]:
         raise DatasetError(
-            f"{path}: sidecar says n_dof={meta.get('n_dof')}, arrays have {arrays['q'].shape[1]}"
+            f"{path}: sidecar says {meta['n_samples']} samples of {meta['n_dof']} DoF, "
+            f"the arrays have {list(arrays['q'].shape)}"
         )
     return Dataset(arrays, meta)
 

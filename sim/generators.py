@@ -13,9 +13,10 @@ import numpy as np
 from scipy.interpolate import make_interp_spline
 
 from sim.datasets import CHARACTER_TEST_LETTERS, UNITS, Dataset, shipped_path
-from sim.errors import DatasetError
+from sim.errors import ArgumentError, DatasetError
 
 KINDS = ("uniform", "character", "release", "torque-profile", "uniform-test")
+DEFAULT_SAMPLES = {"uniform": 100_000, "release": 3, "torque-profile": 3}  # samples or trajectories
 
 
 def _hdot_qd(system, q: np.ndarray, qd: np.ndarray) -> np.ndarray:
@@ -56,9 +57,18 @@ def _meta(system, generator: str, seed, dt, split: str, **extra) -> dict:
 
 
 def _state_box(system) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Sampling box: q limits (±π for continuous joints), velocity and torque ranges."""
-    lim = system.q_limits.copy()
+    """Sampling box: q limits (±π for continuous joints), velocity and torque ranges.
+
+    Raises DatasetError naming a non-continuous joint without finite position limits (e.g. an
+    unlimited prismatic joint of a robot file), or a joint without finite velocity/torque ranges.
+    """
+    lim = np.array(system.q_limits, dtype=np.float64)
     lim[system.continuous] = [-np.pi, np.pi]
+    for j, name in enumerate(system.joint_names):
+        if not np.isfinite(lim[j]).all():
+            raise DatasetError(f"{system.name}: joint {name!r} has no position range to sample (give limits)")
+        if not (np.isfinite(system.qd_limits[j]) and np.isfinite(system.tau_limits[j])):
+            raise DatasetError(f"{system.name}: joint {name!r} has no finite velocity or torque range")
     return lim, system.qd_limits, system.tau_limits
 
 
@@ -104,6 +114,8 @@ def character(system=None, rate_hz: float | None = None) -> Dataset:
         raw = {k: f[k] for k in f.files}
     labels = raw["labels"].astype(str)
     traj = raw["traj_id"].astype(np.int64)
+    if rate_hz is not None and not (np.isfinite(rate_hz) and rate_hz > 0):
+        raise ArgumentError(f"rate_hz must be a positive finite number (Hz), got {rate_hz}")
     if rate_hz is None:
         arrays = {
             "q": raw["qp"], "qd": raw["qv"], "qdd": raw["qa"], "tau": raw["tau"], "m": raw["m"],
@@ -212,21 +224,51 @@ def torque_profile(system, n_traj: int = 3, duration: float = 2.0, dt: float = 0
     return _trajectories(system, q0, q0.copy(), tau, dt_sim, every, "torque-profile", seed)
 
 
+def _check_count(name: str, value, minimum: int = 1) -> int:
+    if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < minimum:
+        raise ArgumentError(f"{name} must be an integer >= {minimum}, got {value!r}")
+    return int(value)
+
+
+def check_generate_args(kind: str, samples: int | None, seed: int, rate_hz: float | None) -> int | None:
+    """Check the arguments of :func:`generate` without generating anything; returns the number of
+    samples or trajectories the kind will make (None for the fixed-size sets)."""
+    if kind not in KINDS:
+        raise DatasetError(f"unknown data set kind {kind!r}; known kinds: {', '.join(KINDS)}")
+    _check_count("seed", seed, 0)
+    if samples is not None:
+        if kind not in DEFAULT_SAMPLES:
+            raise ArgumentError(f"the {kind} set has a fixed size: samples does not apply")
+        samples = _check_count("samples", samples)
+    if rate_hz is not None:
+        if kind != "character":
+            raise ArgumentError(f"rate_hz applies to the character set only, not to {kind}")
+        if not (np.isfinite(rate_hz) and rate_hz > 0):
+            raise ArgumentError(f"rate_hz must be a positive finite number (Hz), got {rate_hz}")
+    return DEFAULT_SAMPLES.get(kind) if samples is None else samples
+
+
 def generate(
     system, kind: str, samples: int | None = None, seed: int = 0, rate_hz: float | None = None
 ) -> Dataset:
     """Dispatch for the CLI: ``kind`` in :data:`KINDS`; ``samples`` = samples (uniform) or
-    trajectories (release, torque-profile); ``rate_hz`` re-derives the character set."""
+    trajectories (release, torque-profile), default :data:`DEFAULT_SAMPLES`; ``seed`` >= 0;
+    ``rate_hz`` re-derives the character set.
+
+    Raises DatasetError (unknown kind, a kind the system has no data for) or ArgumentError (a
+    parameter out of range, or one the kind does not use: nothing is silently ignored).
+    """
+    n = check_generate_args(kind, samples, seed, rate_hz)
     if kind == "uniform":
-        return uniform(system, samples or 100_000, seed)
+        return uniform(system, n, seed)
     if kind == "character":
         if system.name != "pendulum2":
             raise DatasetError(f"the character set exists for pendulum2 only, not {system.name!r}")
         return character(system, rate_hz=rate_hz)
     if kind == "uniform-test":
+        if system.name != "pendulum2":
+            raise DatasetError(f"the uniform test trajectories exist for pendulum2 only, not {system.name!r}")
         return uniform_test_trajectories()
     if kind == "release":
-        return release(system, n_traj=samples or 3, seed=seed)
-    if kind == "torque-profile":
-        return torque_profile(system, n_traj=samples or 3, seed=seed)
-    raise DatasetError(f"unknown data set kind {kind!r}; known kinds: {', '.join(KINDS)}")
+        return release(system, n_traj=n, seed=seed)
+    return torque_profile(system, n_traj=n, seed=seed)

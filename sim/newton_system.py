@@ -25,6 +25,7 @@ import numpy as np
 import warp as wp
 
 from sim.integrate import check_batch, rollout_rk4
+from sim.newton_options import apply_requested
 from sim.robots import RobotSpec
 
 _DEVICE = "cpu"
@@ -64,6 +65,7 @@ class NewtonSystem:
     """
 
     def __init__(self, spec: RobotSpec, damping: bool = True, chunk: int = 1024) -> None:
+        apply_requested()  # forward-only Newton modules, if this process asked (sim.newton_options)
         self.spec = spec
         self.name = spec.name
         self.n_dof = spec.n_dof
@@ -87,9 +89,13 @@ class NewtonSystem:
         return other
 
     def analytic(self):
-        """A closed-form numpy model of this robot (validated against Newton), or None (wam4, files)."""
+        """A closed-form numpy model of this robot (validated against Newton), or None where there is
+        none: wam4, and every robot file (even one named like a registered robot)."""
         from sim.analytic import analytic_model
+        from sim.robots import ROBOTS
 
+        if ROBOTS.get(self.name) is not self.spec:
+            return None
         return analytic_model(self.name, damping=bool(self.damping.any()))
 
     # ------------------------------------------------------------------ Newton evaluation

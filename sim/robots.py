@@ -2,7 +2,8 @@
 Newton ``ModelBuilder`` constructions.
 
 Every builder returns a single-articulation :class:`newton.ModelBuilder`; :mod:`sim.newton_system`
-replicates it to evaluate a batch of states in one launch.
+replicates it to evaluate a batch of states in one launch. Newton and Warp are imported by the
+builders, not by this module: the parameters and :data:`ROBOTS` are plain Python and numpy.
 """
 
 from __future__ import annotations
@@ -10,14 +11,13 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
-import warp as wp
 
-wp.config.quiet = True  # no start-up banner
-wp.config.log_level = max(wp.config.log_level, wp.LOG_WARNING)  # no per-module load lines
-
-import newton  # noqa: E402  (after quieting warp)
+if TYPE_CHECKING:
+    import newton
+    import warp as wp
 
 INF = float("inf")
 
@@ -56,6 +56,8 @@ class RobotSpec:
 
 
 def _rot_inertia(ixx: float, iyy: float, izz: float) -> wp.mat33:
+    import warp as wp
+
     return wp.mat33(ixx, 0.0, 0.0, 0.0, iyy, 0.0, 0.0, 0.0, izz)
 
 
@@ -80,6 +82,9 @@ P2_TAU_RANGE = (5.0, 3.0)  # N·m, uniform-set torque range (covers max gravity 
 
 
 def _build_pendulum2() -> newton.ModelBuilder:
+    import newton
+    import warp as wp
+
     b = newton.ModelBuilder(up_axis=newton.Axis.Y, gravity=(0.0, -P2_GRAVITY, 0.0))
     # planar motion about z: only Izz matters; Ixx = Iyy = Izz keeps the tensor physically valid
     link1 = b.add_link(com=wp.vec3(P2_R1, 0.0, 0.0), mass=P2_M1, inertia=_rot_inertia(P2_I1, P2_I1, P2_I1))
@@ -130,6 +135,9 @@ CP_QD_RANGE = (2.0, 15.0)  # m/s, rad/s: data-set and safety velocity range (cho
 
 
 def _build_cartpole() -> newton.ModelBuilder:
+    import newton
+    import warp as wp
+
     b = newton.ModelBuilder(up_axis=newton.Axis.Z, gravity=(0.0, 0.0, -CP_GRAVITY))
     cart = b.add_link(mass=CP_CART_MASS, inertia=_rot_inertia(1e-3, 1e-3, 1e-3))
     jx = b.add_joint_prismatic(-1, cart, axis=newton.Axis.X, armature=CP_ARMATURE, label="x")
@@ -180,6 +188,9 @@ FU_QD_RANGE = (20.0, 40.0)  # rad/s, data-set and safety velocity range (chosen)
 
 
 def _build_furuta() -> newton.ModelBuilder:
+    import newton
+    import warp as wp
+
     b = newton.ModelBuilder(up_axis=newton.Axis.Z, gravity=(0.0, 0.0, -FU_GRAVITY))
     # the arm rod lies along its body x; only Izz matters (rotation about the vertical axis); a
     # small Ixx keeps the tensor inside Newton's validity bounds without changing the dynamics
@@ -251,10 +262,15 @@ WAM_QD_LIMITS = (3.0, 3.0, 3.0, 3.0)  # rad/s (chosen safety limit for the emula
 
 def dh_transform(a: float, d: float, alpha: float) -> wp.transform:
     """The fixed part Tz(d) Tx(a) Rx(alpha) of a DH joint transform, as a Warp transform."""
+    import warp as wp
+
     return wp.transform(wp.vec3(a, 0.0, d), wp.quat_from_axis_angle(wp.vec3(1.0, 0.0, 0.0), alpha))
 
 
 def _build_wam4() -> newton.ModelBuilder:
+    import newton
+    import warp as wp
+
     b = newton.ModelBuilder(up_axis=newton.Axis.Z, gravity=(0.0, 0.0, -WAM_GRAVITY))
     parent = -1
     joints = []

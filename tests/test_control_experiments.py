@@ -1,4 +1,6 @@
-"""The control experiments: models (sysid, WAM RNEA, numpy DeLaN), the emulator paths, the run folders."""
+"""The control experiments: DeLaN training, sysid from emulator data, the emulator paths, the run folders
+(the rigid-body models and the sysid fit have their golden tests in test_sim_rigid_body.py and
+test_learners_sysid.py)."""
 
 from __future__ import annotations
 
@@ -9,25 +11,23 @@ import math
 import numpy as np
 import pytest
 import torch
+from figure_checks import assert_png_shows, assert_png_size, errorbar_series
 
+from experiments import control_report as cr
 from experiments import energy_control as ec
 from experiments import inverse_dynamics_control as idc
-from experiments.control_models import (
-    FrictionDelan,
-    NumpyDelan,
-    Q2SysId,
-    WamFast,
-    WamRigidBody,
-    tau_nmse,
-    train_delan,
-)
-from sim import load_system
+from experiments.control_models import fit_sysid, train_delan
+from hil_emulator import TICK_NS
+from learners.metrics import PASSIVE_VAR_FLOOR, tau_nmse
+from sim import analytic_model, load_system
+from sim.rigid_body import rigid_body_model
 
-NEWTON_RTOL = 1e-5  # Newton evaluates in float32
-NUMPY_DELAN_ATOL = 1e-9  # float64 torch reference vs numpy forward mode
-FAST_ATOL = 1e-10  # scalar-Python RNEA vs batched numpy RNEA
-SYSID_RTOL = 1e-6  # noise-free data: the regression recovers the closed-form constants
 UNTRAINED_RATIO = 0.1  # analytic tracking MSE must be 10x below an untrained DeLaN's
+STAT_RTOL = 1e-12  # a stored mean / std vs the same statistic of its stored per-seed values
+ORBIT_RTOL = 1e-9  # the plotted E* orbit's energy vs E* (float64 closed form)
+TICK_S = TICK_NS * 1e-9  # one control tick
+DEADLINE_US = TICK_NS * 1e-3  # the controller's deadline: one tick
+P99_MISS_SHARE = 0.01  # with p99 under the deadline, at most this share of the calls (+ 1) misses it
 TINY = dict(collect_s=12.0, chunk_s=12.0, seeds=1, model_seeds=1, epochs=2, width=16, batch_size=256,
             eval_s={"furuta": 7.0, "cartpole": 7.0}, latency_steps=200)  # fmt: skip
 
@@ -42,100 +42,56 @@ def wam():
     return load_system("wam4")
 
 
-def _states(n, B=12, seed=0):
-    rng = np.random.default_rng(seed)
-    return rng.uniform(-1.5, 1.5, (B, n)), rng.normal(size=(B, n)), rng.normal(size=(B, n))
+def _assert_stats_of_per_seed(stats: dict, n_seeds: int) -> None:
+    """``{"mean", "std", "per_seed"}`` holds ``n_seeds`` finite values and their mean and std."""
+    per_seed = stats["per_seed"]
+    assert len(per_seed) == n_seeds and np.isfinite(per_seed).all()
+    assert stats["mean"] == pytest.approx(np.mean(per_seed), rel=STAT_RTOL)
+    assert stats["std"] == pytest.approx(np.std(per_seed), rel=STAT_RTOL, abs=0.0)
+
+
+def _assert_loop_latency(p50_us: float, p99_us: float, misses: int, calls: int) -> None:
+    """In-loop controller latency percentiles (µs) agree with the deadline misses of ``calls`` calls."""
+    assert np.isfinite([p50_us, p99_us]).all() and 0.0 < p50_us <= p99_us
+    if p99_us < DEADLINE_US:
+        assert misses <= P99_MISS_SHARE * calls + 1, (misses, calls, p99_us)
+    if p50_us > DEADLINE_US:
+        assert misses >= calls / 2, (misses, calls, p50_us)
+
+
+def _assert_episode_timing(episode: dict, eval_s: float) -> None:
+    """One swing-up episode: a controller call per tick (no drops), all inside the episode's wall time,
+    so half the ticks' worth of p50 latency fits in it."""
+    ticks = round(eval_s / TICK_S)
+    _assert_loop_latency(
+        episode["latency_p50_us"], episode["latency_p99_us"], episode["deadline_misses"], ticks
+    )
+    assert np.isfinite(episode["wall_s"])
+    if episode["stop_reason"] is None:  # every tick ran
+        assert ticks / 2 * episode["latency_p50_us"] * 1e-6 <= episode["wall_s"]
+
+
+def _assert_step_latency(latency: dict, steps: int) -> None:
+    """A controller-step benchmark of ``steps`` steps: finite, ordered percentiles (µs)."""
+    assert latency["n"] == steps
+    for clock in ("wall", "cpu"):
+        p50, p99 = latency[f"{clock}_p50_us"], latency[f"{clock}_p99_us"]
+        assert np.isfinite([p50, p99]).all() and 0.0 < p50 <= p99, (clock, p50, p99)
 
 
 # ---------------------------------------------------------------------------------------------- models
 
 
-@pytest.mark.parametrize("what", ["mass_matrix", "gravity", "inverse", "kinetic"])
-def test_wam_rnea_matches_newton(wam, what):
-    q, qd, qdd = _states(4)
-    m = WamRigidBody()
-    if what == "inverse":
-        ref, got = wam.inverse(q, qd, qdd), m.inverse(q, qd, qdd)
-    elif what == "kinetic":
-        ref, got = wam.energy(q, qd)[0], m.energy(q, qd)[0]
-    else:
-        ref, got = getattr(wam, what)(q), getattr(m, what)(q)
-    np.testing.assert_allclose(got, ref, rtol=NEWTON_RTOL, atol=NEWTON_RTOL * np.abs(ref).max())
-
-
-def test_wam_potential_matches_newton_up_to_a_constant(wam):
-    q, qd, _ = _states(4)
-    dv = wam.energy(q, qd)[1] - WamRigidBody().energy(q, qd)[1]
-    assert np.ptp(dv) < NEWTON_RTOL * 100
-
-
-@pytest.mark.parametrize("what", ["mass_matrix", "inverse", "forward"])
-def test_wam_fast_path_equals_batched(what):
-    q, qd, x = _states(4, B=3, seed=1)
-    theta = WamRigidBody().theta.copy()
-    theta[40:] = [0.3, 0.2, 0.1, 0.05, 0.5, 0.4, 0.3, 0.2]  # friction on
-    a, b = WamRigidBody(theta), WamFast(theta)
-    args = (q,) if what == "mass_matrix" else (q, qd, x)
-    np.testing.assert_allclose(getattr(b, what)(*args), getattr(a, what)(*args), atol=FAST_ATOL)
-
-
-def test_wam_regressor_is_linear_in_theta():
-    q, qd, qdd = _states(4, B=5, seed=2)
-    m = WamRigidBody()
-    np.testing.assert_allclose(m.regressor(q, qd, qdd) @ m.theta, m.inverse(q, qd, qdd), atol=1e-12)
-
-
-def test_wam_sysid_fit_reproduces_noise_free_torques():
-    theta = WamRigidBody().theta.copy()
-    theta[40:] = [0.3, 0.2, 0.1, 0.05, 0.5, 0.4, 0.3, 0.2]
-    theta[:40] *= 1.1  # off the nominal prior
-    q, qd, qdd = _states(4, B=300, seed=5)
-    tau = WamRigidBody(theta).inverse(q, qd, qdd)
-    fit = WamFast.fit({"q": q, "qd": qd, "qdd": qdd, "tau": tau}, ridge=1e-12)
-    qs, vs, acc = (x[:3] for x in (q, qd, qdd))  # the fitted WamFast's scalar path at B = 3
-    np.testing.assert_allclose(fit.inverse(qs, vs, acc), tau[:3], atol=SYSID_RTOL * np.abs(tau).max())
-
-
-def test_q2_sysid_recovers_the_furuta_constants(furuta):
-    an = furuta.analytic()
-    q, qd, qdd = _states(2, B=400, seed=3)
-    q[:, 1] *= 2.0
-    tau = an.inverse(q, qd, qdd)
-    fit = Q2SysId.fit({"q": q, "qd": qd, "qdd": qdd, "tau": tau}, ridge=0.0)
-    np.testing.assert_allclose(
-        fit.inverse(q, qd, qdd), tau, rtol=SYSID_RTOL, atol=SYSID_RTOL * np.abs(tau).max()
-    )
-    _, v = fit.energy(np.array([[0.0, 0.0], [0.0, math.pi]]), np.zeros((2, 2)))
-    _, v_true = an.energy(np.array([[0.0, 0.0], [0.0, math.pi]]), np.zeros((2, 2)))
-    assert v[1] - v[0] == pytest.approx(v_true[1] - v_true[0], rel=SYSID_RTOL)
-
-
 def _delan(n=2, continuous=(False, True)):
+    """An untrained DeLaN as train_delan builds it: learned friction and a torque scale."""
+    from learners.models.actuation import FrictionConfig, wrap_model
     from learners.models.structured import StructuredLagrangian
 
     inner = StructuredLagrangian(
         n, [3, 4], width=16, depth=2, activation="softplus", continuous=list(continuous), dtype=torch.float64
     )
-    model = FrictionDelan(inner, tau_scale=2.5e-4, friction=True)
-    with torch.no_grad():
-        model.raw_d.fill_(-1.0)
-        model.raw_f.fill_(-2.0)
-    return model
-
-
-@pytest.mark.parametrize("what", ["inverse", "forward", "mass_matrix", "gravity", "coriolis", "energy"])
-def test_numpy_delan_equals_torch_model(what):
-    model = _delan()
-    q, qd, x = _states(2, B=6, seed=4)
-    ref, got = model.dynamics(1), NumpyDelan(model, 1)
-    if what == "forward":
-        x = x * 1e-3  # torques of the model's scale
-    args = {"mass_matrix": (q,), "gravity": (q,), "coriolis": (q, qd), "energy": (q, qd)}.get(
-        what, (q, qd, x)
-    )
-    a, b = getattr(ref, what)(*args), getattr(got, what)(*args)
-    for u, v in zip(a, b, strict=True) if what == "energy" else [(a, b)]:
-        np.testing.assert_allclose(v, u, atol=NUMPY_DELAN_ATOL * max(1.0, np.abs(u).max()))
+    friction = FrictionConfig(viscous=True, coulomb=True, v_eps=0.02, sign="tanh3", init_viscous=0.3)
+    return wrap_model(inner, friction, tau_scale=2.5e-4)
 
 
 # ------------------------------------------------------------------------------------------ energy control
@@ -150,24 +106,82 @@ def test_ffnn_energy_control_is_not_applicable(furuta):
 def test_tiny_energy_control_run_writes_documented_files(tmp_path):
     m = ec.run(tmp_path, preset=ec.EnergyPreset("tiny", **TINY), systems=("furuta",), progress=False)
     saved = json.loads((tmp_path / "metrics.json").read_text())
-    models = saved["systems"]["furuta"]["models"]
+    assert saved == json.loads(json.dumps(m, default=float))
+    furuta = saved["systems"]["furuta"]
+    models = furuta["models"]
     assert set(models) == set(ec.MODELS)
     for name in ("analytic", "sysid", "delan"):
-        assert {"success_rate", "time_to_upright_s", "latency_p99_us", "per_seed"} <= set(models[name])
+        r, episodes = models[name], models[name]["per_seed"]
+        wins = [e["swing_up"] for e in episodes]
+        assert r["seeds"] == len(episodes) == TINY["seeds"]
+        assert r["successes"] == sum(wins) and r["success_rate"] == sum(wins) / len(wins)
+        times = [e["time_to_upright_s"] for e in episodes if e["swing_up"]]
+        assert r["time_to_upright_s"]["mean"] == (
+            pytest.approx(np.mean(times), rel=STAT_RTOL) if times else None
+        )
+        assert r["latency_p99_us"] == max(e["latency_p99_us"] for e in episodes)
+        assert r["deadline_misses"] == sum(e["deadline_misses"] for e in episodes)
+        for e in episodes:
+            _assert_episode_timing(e, TINY["eval_s"]["furuta"])
     assert models["ffnn"]["success_rate"] is None and models["ffnn"]["applicable"] is False
     assert models["analytic"]["success_rate"] == 1.0  # the analytic model swings up despite the hardware
-    assert saved["latency"]["delan_controller_step_p99_us"] > 0
-    assert (tmp_path / "phase_portrait_furuta.png").stat().st_size > 1000
+    for bench in furuta["step_latency"].values():
+        _assert_step_latency(bench, TINY["latency_steps"])
+    lat = saved["latency"]
+    assert lat["delan_controller_step_p99_us"] == furuta["step_latency"]["delan"]["wall_p99_us"]
+    assert lat["delan_controller_step_cpu_p99_us"] == furuta["step_latency"]["delan"]["cpu_p99_us"]
+    assert lat["delan_in_loop_p99_us"] == models["delan"]["latency_p99_us"]
+    assert lat["deadline_us"] == DEADLINE_US
+    data = furuta["data"]
+    assert data["recorded_s"] == pytest.approx(sum(c["duration_s"] for c in data["chunks"]))
+    assert data["recorded_s"] >= TINY["collect_s"] - TICK_S / 2
+    samples = data["train_samples"] + data["test_samples"]
+    assert data["train_samples"] == int((1.0 - ec.TEST_FRACTION) * samples)
+    assert samples <= round(data["recorded_s"] / TICK_S)  # at most one sample per tick
+    portrait = cr.phase_portrait_figure("furuta", dict.fromkeys(("analytic", "sysid", "delan")), saved)
+    assert_png_size(tmp_path / "phase_portrait_furuta.png", tuple(portrait.get_size_inches()), cr.FIGURE_DPI)
     report = (tmp_path / "report.md").read_text()
     assert "| ffnn | n/a" in report and "## furuta" in report
-    assert m["systems"]["furuta"]["data"]["train_samples"] > 1000
+    for name in ("analytic", "sysid", "delan"):
+        assert f"| {name} | {models[name]['successes']}/{models[name]['seeds']} |" in report
+
+
+def test_phase_portrait_plots_each_trace_over_the_upright_energy_orbit():
+    rng = np.random.default_rng(0)
+    trace = {"q": rng.uniform(-7.0, 7.0, (50, 2)), "qd": rng.normal(size=(50, 2))}
+    tally = {"analytic": {"successes": 3, "seeds": 4}, "delan": {"successes": 0, "seeds": 4}}
+    fig = cr.phase_portrait_figure(
+        "furuta", {"analytic": trace, "delan": None}, {"systems": {"furuta": {"models": tally}}}
+    )
+    with_trace, without = fig.axes
+    assert [ax.get_title() for ax in fig.axes] == [
+        "furuta / analytic: 3/4 swing-ups",
+        "furuta / delan: 0/4 swing-ups",
+    ]
+    (points,) = with_trace.collections
+    np.testing.assert_array_equal(
+        points.get_offsets(), np.stack([np.mod(trace["q"][:, 1], 2 * math.pi), trace["qd"][:, 1]], -1)
+    )
+    assert len(without.collections) == 0  # no trace, no points
+    an = analytic_model("furuta")
+    _, v = an.energy(np.array([[0.0, 0.0], [0.0, math.pi]]), np.zeros((2, 2)))
+    e_up = v[1] - v[0]  # E*: the upright pendulum at rest, above hanging at rest
+    for ax in fig.axes:
+        upper, lower = ax.lines
+        angle, speed = upper.get_xdata(), upper.get_ydata()
+        np.testing.assert_array_equal(lower.get_ydata(), -speed)
+        kin, pot = an.energy(
+            np.stack([np.zeros_like(angle), angle], -1), np.stack([np.zeros_like(speed), speed], -1)
+        )
+        np.testing.assert_allclose(kin + pot - v[0], e_up, rtol=ORBIT_RTOL)  # the arm at rest on the orbit
+        assert angle.min() == 0.0 and angle.max() == pytest.approx(2 * math.pi)
 
 
 def test_sysid_from_emulator_data_swings_up_the_furuta_pendulum(furuta, tmp_path):
     preset = ec.EnergyPreset("t", collect_s=20.0, chunk_s=20.0, seeds=3, eval_s={"furuta": 8.0})
     train, test, _ = ec.collect(furuta, preset, tmp_path)
-    sysid = Q2SysId.fit(train)
-    assert tau_nmse(sysid, test) < 0.2
+    sysid = fit_sysid("furuta", train).dynamics(0)
+    assert tau_nmse(sysid, test, PASSIVE_VAR_FLOOR) < 0.2
     wins = sum(ec.swing_up_episode(furuta, sysid, preset, s)["swing_up"] for s in range(3))
     assert wins >= 2
 
@@ -180,7 +194,7 @@ def test_delan_from_emulator_data_swings_up_the_furuta_pendulum(furuta, tmp_path
     model, _ = train_delan(
         "furuta", sub, [0], 60, width=64, lr=5e-3, batch_size=256, continuous=[False, True]
     )
-    delan = NumpyDelan(model, 0)
+    delan = model.dynamics(0)
     wins = sum(ec.swing_up_episode(furuta, delan, preset, s)["swing_up"] for s in range(3))
     assert wins >= 2
 
@@ -190,8 +204,8 @@ def test_delan_from_emulator_data_swings_up_the_furuta_pendulum(furuta, tmp_path
 
 def test_analytic_tracking_is_far_better_than_an_untrained_model(wam):
     preset = idc.IdPreset("t", eval_s=2.0)
-    plant = WamFast()
-    untrained = NumpyDelan(_delan(4, (False,) * 4), 0)
+    plant = rigid_body_model(wam)
+    untrained = _delan(4, (False,) * 4).dynamics(0)
     good = idc.track(wam, plant, plant, 1.0, 0, preset, "none")
     bad = idc.track(wam, plant, untrained, 1.0, 0, preset, "none")
     assert good["stop_reason"] is None
@@ -219,21 +233,50 @@ def test_tiny_id_control_run_writes_documented_files(tmp_path):
         assert set(tr) == set(idc.MODELS)
         for model in idc.MODELS:
             assert set(tr[model]) == {"1x", "2x"}
-            assert tr[model]["1x"]["mse_joint"]["mean"] >= 0.0 and "mse_motor" in tr[model]["1x"]
-    assert saved["latency"]["delan"]["cpu_p99_us"] > 0
-    assert "delan_extrapolates_better_than_ffnn" in saved["findings"]
-    assert (tmp_path / "tracking_mse.png").stat().st_size > 1000
+            for r in tr[model].values():
+                _assert_stats_of_per_seed(r["mse_joint"], preset.seeds)
+                _assert_stats_of_per_seed(r["mse_motor"], preset.seeds)
+                if var == "none":  # a rigid drive: the motor side is the joint side
+                    assert r["mse_motor"] == r["mse_joint"]
+                else:  # the cable stretch separates them
+                    assert r["mse_motor"]["per_seed"] != r["mse_joint"]["per_seed"]
+                assert r["safety_stops"] == len(r["stop_reasons"])
+                calls = preset.seeds * round(preset.eval_s / TICK_S)  # at most: a safety stop ends a run
+                _assert_loop_latency(r["latency_p50_us"], r["latency_p99_us"], r["deadline_misses"], calls)
+    lat = saved["latency"]
+    assert set(lat) == {"analytic", "ffnn", "delan", "deadline_us"} and lat["deadline_us"] == DEADLINE_US
+    for model in ("analytic", "ffnn", "delan"):
+        _assert_step_latency(lat[model], preset.latency_steps)
+    nominal = saved["variants"]["none"]["tracking"]
+
+    def mse(model, scale):
+        return nominal[model][scale]["mse_joint"]["mean"]
+
+    found = saved["findings"]
+    assert found["delan_extrapolates_better_than_ffnn"] == (mse("delan", "2x") < mse("ffnn", "2x"))
+    assert found["delan_better_than_ffnn_at_train_velocity"] == (mse("delan", "1x") < mse("ffnn", "1x"))
+    assert found["delan_growth"] == pytest.approx(mse("delan", "2x") / mse("delan", "1x"), rel=STAT_RTOL)
+    fig = cr.tracking_figure(saved)
+    for ax, var in zip(fig.axes, saved["variants"], strict=True):
+        key = "mse_joint" if var == "none" else "mse_motor"  # what the controller sees
+        series = errorbar_series(ax)
+        assert list(series) == list(idc.MODELS)
+        for model, (x, y, ends) in series.items():
+            stats = [saved["variants"][var]["tracking"][model][s][key] for s in ("1x", "2x")]
+            assert x == [1.0, 2.0]
+            assert y == [st["mean"] for st in stats]
+            assert ends == [(st["mean"] - st["std"], st["mean"] + st["std"]) for st in stats]
+    assert_png_shows(tmp_path / "tracking_mse.png", fig, cr.FIGURE_DPI)
     assert "model violation `motor_encoder`" in (tmp_path / "report.md").read_text()
 
 
 def test_motor_side_link_sees_the_cable_stretch(wam):
     hw = idc._hardware(wam, 0, "none")
-    link = idc.MotorSideLink(hw.link, hw.actuator, idc.CABLE_STIFFNESS)
-    hw.actuator.u_held = np.array([10.0, -8.0, 4.0, 100.0])  # the last one saturates at 15 N m
+    link = idc.MotorSideLink(hw.link, idc.CABLE_STIFFNESS)
+    tau = np.array([10.0, -8.0, 4.0, 15.0])  # the plant's tau port: the torque applied over the last tick
     q = np.array([0.1, 0.2, 0.3, 1.0])
-    s = link.push(0, q, np.zeros(4))
-    tau = np.clip(hw.actuator.u_held, -hw.actuator.u_max, hw.actuator.u_max)
-    np.testing.assert_allclose(s.q, q + tau / np.asarray(idc.CABLE_STIFFNESS), atol=1e-4)
+    s = link.update(0, {"q": q, "qd": np.zeros(4), "tau": tau})
+    np.testing.assert_allclose(s["y"], q + tau / np.asarray(idc.CABLE_STIFFNESS), atol=1e-4)
 
 
 def test_reference_scales_velocity():

@@ -9,12 +9,21 @@ import numpy as np
 import pytest
 
 from experiments.cli import main as delan
+from hil_emulator.clock import ControllerClock
 from hil_emulator.controllers import EnergySwingUpController, wam_reference
-from hil_emulator.emulator import default_hardware, make_controller, record, replay, run_episode
+from hil_emulator.emulator import (
+    default_hardware,
+    make_controller,
+    record,
+    replay,
+    resolve_model,
+    run_episode,
+)
 from hil_emulator.errors import EnergyNotAvailableError
 from hil_emulator.mcap_io import TICK_NS, read_mcap
 from hil_emulator.pipeline import mcap_to_dataset
 from sim import load_system
+from sim.rigid_body import rigid_body_model
 
 SWING_UP_S = {"furuta": 5.0, "cartpole": 9.0}  # episode lengths; swing-up takes ~1.4 s and ~6.5 s
 WAM_TRACK_S = 1.0  # s of WAM tracking (the Newton plant runs at ~0.2x real time on 2 shared cores)
@@ -28,15 +37,28 @@ def systems():
     return {name: load_system(name) for name in ("furuta", "cartpole", "wam4")}
 
 
+def _plant(system):
+    """The episodes' plant: run_episode's default, the robot's float64 rigid-body model
+    (single-state Warp path, ~4x faster than the closed form's batched numpy path)."""
+    return rigid_body_model(system)
+
+
 def _episode(system, duration, controller="energy", writer_path=None, **hw_kw):
     hw = default_hardware(system, **hw_kw)
-    model = system.analytic() or system
+    model = resolve_model("analytic", system)
     ctl = make_controller(controller, model, hw, system.name)
     if writer_path is not None:
         return record(
-            system, controller, "analytic", duration, writer_path, hardware=hw, deadline_policy="log"
+            system,
+            controller,
+            "analytic",
+            duration,
+            writer_path,
+            hardware=hw,
+            deadline_policy="log",
+            plant_model=_plant(system),
         )
-    return run_episode(system, ctl, hw, duration, deadline_policy="log"), ctl
+    return run_episode(system, ctl, hw, duration, deadline_policy="log", plant_model=_plant(system)), ctl
 
 
 @pytest.mark.parametrize("name", ["furuta", "cartpole"])
@@ -117,6 +139,10 @@ class _SlowController:
     def __init__(self, inner, slow_calls):
         self.inner, self.slow, self.calls = inner, set(slow_calls), 0
 
+    def reset(self):
+        self.inner.reset()
+        self.calls = 0
+
     def step(self, stamp_ns, q):
         self.calls += 1
         if self.calls in self.slow:
@@ -125,11 +151,11 @@ class _SlowController:
 
 
 @pytest.mark.parametrize("policy", ["hold", "skip"])
-def test_deadline_miss_is_counted_and_policy_applied(systems, policy):
+def test_wall_clock_deadline_miss_is_counted_and_policy_applied(systems, policy):
     s = systems["furuta"]
     hw = default_hardware(s)
     ctl = _SlowController(make_controller("energy", s.analytic(), hw, "furuta"), slow_calls={10, 20})
-    result = run_episode(s, ctl, hw, 0.2, deadline_policy=policy)
+    result = run_episode(s, ctl, hw, 0.2, deadline_policy=policy, clock=ControllerClock("wall"))
     assert result.deadline_misses >= 2
     kinds = [e[1] for e in result.events]
     assert kinds.count("deadline_miss") == result.deadline_misses
@@ -157,7 +183,7 @@ def test_energy_controller_without_energy_raises(systems):
     s = systems["furuta"]
     hw = default_hardware(s)
     with pytest.raises(EnergyNotAvailableError, match="energy not available"):
-        EnergySwingUpController(_NoEnergy(s.analytic()), hw.actuator, gains=None)
+        EnergySwingUpController(_NoEnergy(s.analytic()), hw.actuator.law, gains=None)
 
 
 @pytest.mark.parametrize("hw_kw", [{}, {"noise": True, "jitter_ns": 30_000, "drop_prob": 0.05}])

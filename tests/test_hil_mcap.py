@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -38,7 +39,8 @@ def _payloads(k: int) -> dict[str, dict]:
     }
 
 
-def _record(path, n_ticks: int = N_TICKS, finish: bool = True) -> None:
+def _record(path, n_ticks: int = N_TICKS, finish: bool = True) -> Path:
+    """Record ``n_ticks``; returns the file (``finish=False``: killed, the partial ``<path>.tmp``)."""
     w = McapLogWriter(path, metadata={"run": {"system": "test"}})
     for k in range(n_ticks):
         for topic, payload in _payloads(k).items():
@@ -46,6 +48,7 @@ def _record(path, n_ticks: int = N_TICKS, finish: bool = True) -> None:
         if k % 40 == 3:
             w.write("/events", k * TICK_NS, {"tick": k, "kind": "note", "detail": f"tick {k}"})
     w.close() if finish else w.abort()
+    return Path(path) if finish else Path(w.partial_path)
 
 
 def _ticks(log, topic: str = "/sensors") -> list[int]:
@@ -126,8 +129,8 @@ def test_truncation_never_loses_a_complete_chunk(recording, tmp_path):
 
 
 def test_killed_recorder_keeps_every_flushed_chunk(tmp_path):
-    p = tmp_path / "killed.mcap"
-    _record(p, n_ticks=137, finish=False)
+    p = _record(tmp_path / "killed.mcap", n_ticks=137, finish=False)
+    assert p.name == "killed.mcap.tmp" and not (tmp_path / "killed.mcap").exists()
     with pytest.raises(McapTruncatedError):
         read_mcap(p)
     partial = read_mcap(p, allow_truncated=True)
@@ -273,3 +276,138 @@ def test_salvage_report_accounts_for_lost_bytes(recording, tmp_path):
     assert report["chunks_recovered"] == len(chunks) - 1
     assert report["first_unrecovered_offset"] == chunks[1].offset
     assert report["unrecovered_bytes"] >= chunks[1].end - chunks[1].offset
+
+
+# ---------------------------------------------------------------------------------------------- issue 14
+
+RESULT_META = {"ticks": "200", "stop_reason": "null"}
+
+
+def _official_metadata(path) -> dict[str, dict[str, str]]:
+    """Metadata as the official mcap reader (and Foxglove) sees it: through the MetadataIndex records."""
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        assert reader.get_summary().statistics.metadata_count == len(reader.get_summary().metadata_indexes)
+        return {m.name: dict(m.metadata) for m in reader.iter_metadata()}
+
+
+def test_finished_recording_indexes_its_metadata(recording):
+    path, _, _ = recording
+    assert _official_metadata(path) == {"run": {"system": "test"}}
+
+
+def test_metadata_added_later_is_indexed_and_read(tmp_path):
+    p = tmp_path / "m.mcap"
+    with McapLogWriter(p, metadata={"run": {"system": "test"}}) as w:
+        for k in range(120):
+            w.write("/sensors", k * TICK_NS, _payloads(k)["/sensors"])
+        w.add_metadata("result", RESULT_META)
+        w.write("/sensors", 120 * TICK_NS, _payloads(120)["/sensors"])
+    expected = {"run": {"system": "test"}, "result": RESULT_META}
+    assert read_mcap(p).metadata == expected == _official_metadata(p)
+    assert _ticks(read_mcap(p)) == list(range(121))
+
+
+def test_writer_leaves_the_target_untouched_until_it_is_finished(tmp_path):
+    p = tmp_path / "r.mcap"
+    p.write_bytes(b"earlier recording")
+    w = McapLogWriter(p)
+    w.write("/sensors", 0, _payloads(0)["/sensors"])
+    w.flush()
+    assert p.read_bytes() == b"earlier recording" and Path(w.partial_path).stat().st_size > 0
+    w.close()
+    assert _ticks(read_mcap(p)) == [0] and not Path(w.partial_path).exists()
+
+
+def test_an_exception_keeps_the_finished_recording_under_its_temporary_name(tmp_path):
+    p = tmp_path / "r.mcap"
+    with pytest.raises(RuntimeError), McapLogWriter(p) as w:
+        w.write("/sensors", 0, _payloads(0)["/sensors"])
+        raise RuntimeError("the run failed")
+    assert not p.exists()
+    assert _ticks(read_mcap(w.partial_path)) == [0]  # finished, readable without salvage
+
+
+def test_a_second_writer_of_the_same_recording_is_refused(tmp_path):
+    from sim.errors import RunLockedError
+
+    w = McapLogWriter(tmp_path / "r.mcap")
+    with pytest.raises(RunLockedError, match="another process"):
+        McapLogWriter(tmp_path / "r.mcap")
+    w.close()
+
+
+def test_salvage_keeps_the_metadata_of_an_intact_file(recording, tmp_path):
+    path, _, _ = recording
+    report = salvage(path, tmp_path / "ok.mcap")
+    assert read_mcap(tmp_path / "ok.mcap").metadata == {"run": {"system": "test"}}
+    assert _official_metadata(tmp_path / "ok.mcap") == {"run": {"system": "test"}}
+    assert report.metadata_recovered == ["run"]
+
+
+def test_salvage_keeps_the_metadata_of_a_killed_recording(tmp_path):
+    w = McapLogWriter(tmp_path / "k.mcap", metadata={"run": {"system": "test"}})
+    for k in range(120):
+        w.write("/sensors", k * TICK_NS, _payloads(k)["/sensors"])
+        if k == 60:
+            w.add_metadata("checkpoint", {"tick": "60"})  # between chunks
+    w.abort()
+    salvage(w.partial_path, tmp_path / "ok.mcap")
+    expected = {"run": {"system": "test"}, "checkpoint": {"tick": "60"}}
+    assert read_mcap(tmp_path / "ok.mcap").metadata == expected
+
+
+def test_salvaged_recording_replays_without_naming_its_system(tmp_path, capsys):
+    from experiments.cli import main
+
+    rec, sal = tmp_path / "F.mcap", tmp_path / "S.mcap"
+    args = ["--controller", "energy", "--duration", "0.2", "--deadline-policy", "log"]
+    assert main(["hil", "record", "--system", "furuta", *args, "--out", str(rec)]) == 0
+    assert main(["hil", "salvage", "--in", str(rec), "--out", str(sal)]) == 0
+    assert read_mcap(sal).metadata["run"] == read_mcap(rec).metadata["run"]
+    capsys.readouterr()
+    assert main(["hil", "replay", "--in", str(sal), "--controller", "energy", "--require-identical"]) == 0
+    assert json.loads(capsys.readouterr().out.splitlines()[-1])["identical"] is True
+
+
+def test_a_killed_recording_salvages_into_its_own_target(tmp_path, capsys):
+    from experiments.cli import main
+
+    w = McapLogWriter(tmp_path / "k.mcap", metadata={"run": {"system": "test"}})
+    for k in range(120):
+        w.write("/sensors", k * TICK_NS, _payloads(k)["/sensors"])
+    w.abort()
+    partial_bytes = Path(w.partial_path).read_bytes()
+    assert main(["hil", "salvage", "--in", w.partial_path, "--out", str(tmp_path / "k.mcap")]) == 0
+    assert _ticks(read_mcap(tmp_path / "k.mcap")) == list(range(100))  # the flushed chunks
+    assert Path(w.partial_path).read_bytes() == partial_bytes  # the input is kept as it was
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["k.mcap", "k.mcap.tmp"]
+
+
+KILL_AFTER_BYTES = 50_000  # the recorder is SIGKILLed once its partial file has this many bytes
+
+
+@pytest.mark.slow  # a `delan` process of its own (imports, Newton) and a real SIGKILL
+def test_sigkilled_recorder_leaves_a_salvageable_partial_and_no_target(tmp_path):
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "r.mcap"
+    cmd = [sys.executable, "-m", "experiments.cli", "hil", "record", "--system", "furuta", "--controller",
+           "energy", "--duration", "60", "--deadline-policy", "log", "--out", str(out)]  # fmt: skip
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    partial = tmp_path / "r.mcap.tmp"
+    deadline = time.monotonic() + 300
+    while not (partial.exists() and partial.stat().st_size > KILL_AFTER_BYTES):
+        assert proc.poll() is None and time.monotonic() < deadline
+        time.sleep(0.05)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert not out.exists()
+    report = salvage(partial, tmp_path / "ok.mcap")
+    log = read_mcap(tmp_path / "ok.mcap")
+    assert report.chunks_recovered >= 1 and log.metadata["run"]["system"] == "furuta"
+    assert _ticks(log) == list(range(len(log.topic("/sensors"))))

@@ -10,7 +10,16 @@ import torch
 
 from learners.checkpoint import load_checkpoint, save_checkpoint
 from learners.errors import ConfigError
-from learners.models.actuation import Actuated, FrictionConfig, StackedFriction, wrap_model
+from learners.models.actuation import (
+    AUTO_TAU_SCALE,
+    SMOOTH_SIGNS,
+    Actuated,
+    FrictionConfig,
+    StackedFriction,
+    friction_force,
+    smooth_sign,
+    wrap_model,
+)
 from learners.models.base import StackedModel
 from learners.registry import build_model
 from sim.protocol import DynamicsModel
@@ -414,3 +423,136 @@ def test_rollouts_with_friction_dissipate_energy(name):
     np.testing.assert_allclose(E_free, E_free[..., :1].repeat(ROLLOUT_STEPS + 1, -1), rtol=0, atol=ENERGY_TOL)
     assert (np.diff(E, axis=-1) < 0).all()
     assert (E[..., 0] - E[..., -1] > 100 * ENERGY_TOL).all()
+
+
+# ---- the one friction law: smooth sign, numpy and torch ---------------------------------------------
+SIGN_TOL = 1e-15  # numpy vs torch evaluation of the same law, float64
+SCALE_TOL = 1e-12  # torque-scaled wrapper vs the explicit formula, relative
+
+
+@pytest.mark.parametrize("shape", SMOOTH_SIGNS)
+def test_smooth_sign_is_an_odd_bounded_sign_in_numpy_and_torch(shape):
+    qd = np.linspace(-3.0, 3.0, 61)
+    s = smooth_sign(qd, 0.02, shape)
+    np.testing.assert_allclose(
+        s, smooth_sign(torch.as_tensor(qd), 0.02, shape).numpy(), rtol=0, atol=SIGN_TOL
+    )
+    np.testing.assert_array_equal(s, -smooth_sign(-qd, 0.02, shape))
+    assert (np.abs(s) <= 1).all() and np.allclose(s[np.abs(qd) > 0.5], np.sign(qd[np.abs(qd) > 0.5]))
+
+
+@pytest.mark.parametrize(("shape", "slope"), [("tanh", 1.0 / 0.02), ("tanh3", 0.0)])
+def test_smooth_sign_slope_at_rest_and_finite_gradients_far_from_it(shape, slope):
+    """tanh has slope 1/v_eps at rest (a linearisation reads F_c / v_eps as damping), its cube none;
+    both have finite gradients at any speed, float32 included."""
+    qd = torch.tensor([0.0], dtype=torch.float64, requires_grad=True)
+    (g,) = torch.autograd.grad(smooth_sign(qd, 0.02, shape).sum(), qd)
+    assert g.item() == pytest.approx(slope)
+    fast = torch.tensor([-1e6, -50.0, 50.0, 1e6], dtype=torch.float32, requires_grad=True)
+    (g,) = torch.autograd.grad(smooth_sign(fast, 0.01, shape).sum(), fast)
+    assert torch.isfinite(g).all()
+
+
+def test_smooth_sign_refuses_unknown_shapes_and_widths():
+    with pytest.raises(ConfigError, match="smooth sign"):
+        smooth_sign(np.zeros(2), 0.02, "sign")
+    with pytest.raises(ConfigError, match="v_eps"):
+        smooth_sign(np.zeros(2), 0.0)
+    with pytest.raises(ConfigError, match="friction sign"):
+        FrictionConfig(sign="cube")
+
+
+@pytest.mark.parametrize("shape", SMOOTH_SIGNS)
+def test_friction_law_in_numpy_equals_the_torch_module(shape):
+    cfg = FrictionConfig(viscous=True, coulomb=True, stiction=True, v_eps=0.05, sign=shape)
+    fr = StackedFriction(cfg, N_DOF, len(SEEDS), torch.float64)
+    _set_coefficients(fr, viscous=[[0.3, 0.1], [0.2, 0.4]], coulomb=[[0.5, 0.2], [0.1, 0.3]])
+    qd = _states(B=20)[1]
+    co = {k: v.detach().numpy()[:, None, :] for k, v in fr.coefficients().items()}
+    want = fr(qd).detach().numpy()
+    np.testing.assert_allclose(friction_force(qd.numpy(), co, 0.05, shape), want, rtol=0, atol=SIGN_TOL)
+
+
+def test_coulomb_friction_takes_the_configured_sign():
+    fr = StackedFriction(FrictionConfig(viscous=False, coulomb=True, v_eps=0.02, sign="tanh3"), N_DOF, 2)
+    qd = torch.linspace(-0.1, 0.1, 9, dtype=torch.float32).reshape(1, -1, 1).expand(2, -1, N_DOF)
+    torch.testing.assert_close(fr(qd), 0.01 * torch.tanh(qd / 0.02) ** 3)
+
+
+# ---- torque scale -----------------------------------------------------------------------------------
+def _scaled(name="delan-structured", s=0.05):
+    """The control experiments' DeLaN: learned viscous + Coulomb friction (tanh^3 sign) and a torque scale."""
+    cfg = FrictionConfig(viscous=True, coulomb=True, v_eps=0.02, sign="tanh3")
+    model = wrap_model(_inner(name), cfg, tau_scale=s)
+    _set_coefficients(model.friction, viscous=[[0.3, 0.1], [0.2, 0.4]], coulomb=[[0.5, 0.2], [0.1, 0.3]])
+    return model
+
+
+def test_torque_scale_multiplies_every_force_of_the_inner_model():
+    """u = s (H' qdd + c' + g' + D' qd + F' tanh(qd / v_eps)^3), H = s H', (T, V) = s (T', V') and the
+    forward model inverts u."""
+    s, model = 0.05, _scaled()
+    inner, co = model.inner, model.friction.coefficients()
+    q, qd, qdd = _states(B=12)
+    with torch.no_grad():
+        f = co["viscous"][:, None] * qd + co["coulomb"][:, None] * torch.tanh(qd / 0.02) ** 3
+        want = s * (inner.inverse_t(q, qd, qdd) + f)
+        u = model.inverse_t(q, qd, qdd)
+        pairs = [(u, want), (model.forward_t(q, qd, u)[0], qdd)]
+        pairs += [
+            (model.mass_matrix_t(q), s * inner.mass_matrix_t(q)),
+            (model.gravity_t(q), s * inner.gravity_t(q)),
+        ]
+        pairs += list(zip(model.energy_t(q, qd), (s * e for e in inner.energy_t(q, qd)), strict=True))
+    for got, ref in pairs:
+        torch.testing.assert_close(got, ref, rtol=0, atol=SCALE_TOL * (1 + ref.abs().max().item()))
+
+
+def test_torque_scale_in_hamiltonian_coordinates():
+    """p = s p' in SI: Hamilton's equations under u and their inverse agree; qd is the inner model's."""
+    model = _scaled("hnn-structured")
+    q, qd, u = _states(B=12)
+    with torch.no_grad():
+        p = model.to_native(q, qd)
+        torch.testing.assert_close(p, 0.05 * model.inner.to_native(q, qd), rtol=0, atol=SCALE_TOL)
+        qd2, pdot = model.rhs_native_t(q, p, u)
+        u2 = model.inverse_native_t(q, p, pdot)
+    torch.testing.assert_close(qd2, qd, rtol=0, atol=1e-9)
+    torch.testing.assert_close(u2, u, rtol=0, atol=1e-9 * (1 + u.abs().max().item()))
+
+
+def test_automatic_torque_scale_is_fitted_from_the_data_and_kept_in_the_state_dict(tmp_path):
+    model = wrap_model(_inner(), None, tau_scale=AUTO_TAU_SCALE)
+    rng = np.random.default_rng(0)
+    arrays = {k: rng.normal(size=(200, N_DOF)) for k in ("q", "qd", "qdd")}
+    arrays["tau"] = 3e-3 * rng.normal(size=(200, N_DOF))
+    model.fit_scales(arrays)
+    want = np.std(arrays["tau"][:, 0]) / np.std(arrays["qdd"][:, 0])
+    assert float(model.scale()) == pytest.approx(want, rel=1e-12)
+    payload = dict(config={}, dataset_hash="x", epoch=0, optimizer_state={}, rng_states=[], history={})
+    save_checkpoint(tmp_path / "m.ckpt", {**payload, "model_state": model.state_dict()})
+    again = wrap_model(_inner(), None, tau_scale=AUTO_TAU_SCALE)
+    again.load_state_dict(load_checkpoint(tmp_path / "m.ckpt")["model_state"])
+    assert float(again.scale()) == float(model.scale())
+
+
+def test_trainer_fits_the_torque_scale_and_floors_a_passive_joints_loss_weight():
+    from learners.training import Trainer, make_config
+
+    rng = np.random.default_rng(1)
+    data = {k: rng.normal(size=(64, N_DOF)) for k in ("q", "qd", "qdd")}
+    data["tau"] = np.stack([2e-3 * rng.normal(size=64), np.zeros(64)], -1)  # joint 1 is passive
+    cfg = make_config(
+        "pendulum2", model="delan-structured", seeds=SEEDS, epochs=1, width=8, dtype="float64",
+        progress=False, val_every=0, friction=["viscous", "coulomb"], friction_sign="tanh3",
+        friction_v_eps=0.02, friction_init=0.0025, tau_scale=0.0, tau_var_floor=1e-2,
+    )  # fmt: skip
+    trainer = Trainer(cfg, data)
+    assert float(trainer.model.scale()) == pytest.approx(
+        np.std(data["tau"][:, 0]) / np.std(data["qdd"][:, 0])
+    )
+    assert trainer.model.friction.cfg.sign == "tanh3"
+    coulomb = trainer.model.friction.coefficients()["coulomb"]
+    torch.testing.assert_close(coulomb, torch.full((len(SEEDS), N_DOF), 0.0025, dtype=torch.float64))
+    var0 = np.var(data["tau"][:, 0])
+    np.testing.assert_allclose(trainer.weights["tau"].numpy(), [1 / var0, 1 / (1e-2 * var0)], rtol=1e-12)

@@ -6,7 +6,9 @@ import json
 
 import numpy as np
 import pytest
+from figure_checks import assert_png_size
 
+from experiments import model_prediction_report as mpr
 from learners.metrics import (
     energy_drift,
     energy_tracking_error,
@@ -21,6 +23,7 @@ from learners.registry import build_model
 EXACT_NMSE = 1e-12  # system identification with the true parameters
 ENERGY_TRACK_TOL = 1e-5  # J: the true model vs its own energy (README constants rounded)
 PARALLEL_RTOL = 1e-4  # worker-process training vs in-process (torch thread counts differ)
+STAT_RTOL = 1e-12  # a stored mean / std vs the same statistic of its stored per-seed values
 DT = 0.01
 
 
@@ -140,12 +143,23 @@ def test_model_prediction_writes_the_contract(tmp_path):
         assert set(ds) == {"ffnn", "sysid"}
         for m in ds.values():
             for key in ("tau_nmse", "inertial_nmse", "coriolis_nmse", "gravity_nmse", "state_error", "vpt_s"):
-                assert set(m[key]) == {"mean", "std", "per_seed"} and len(m[key]["per_seed"]) == 2
+                per_seed = np.array([np.nan if v is None else v for v in m[key]["per_seed"]], dtype=float)
+                assert len(per_seed) == 2 and np.isfinite(per_seed).any(), key
+                assert m[key]["mean"] == pytest.approx(np.nanmean(per_seed), rel=STAT_RTOL), key
+                assert m[key]["std"] == pytest.approx(np.nanstd(per_seed), rel=STAT_RTOL, abs=0.0), key
     assert metrics["character"]["sysid"]["tau_nmse"]["mean"] < 1e-8
-    assert metrics["uniform"]["sysid"]["vpt_s"]["mean"] == pytest.approx(8.0, abs=0.05)
+    vpt = metrics["uniform"]["sysid"]["vpt_s"]
+    assert vpt["mean"] == pytest.approx(8.0, abs=0.05)
     report = (tmp_path / "report.md").read_text()
     assert "2.2e-06" in report  # the paper's ffnn character value beside ours
-    assert (tmp_path / "fig_inverse_character.png").stat().st_size > 1000
+    assert f"{vpt['mean']:.2f} ± {vpt['std']:.2f}" in report  # our value in the table
+    assert_png_size(tmp_path / "fig_inverse_character.png", mpr.INVERSE_FIGSIZE, mpr.INVERSE_DPI)
+    rollout_size = (
+        mpr.FIGURE_WIDTH,
+        mpr.ROLLOUT_PANEL_HEIGHT * 2 * mpr.ROLLOUT_TRAJECTORIES,
+    )  # >= 2 test trajectories
+    for ds in ("character", "uniform"):
+        assert_png_size(tmp_path / f"fig_rollout_{ds}.png", rollout_size, mpr.ROLLOUT_DPI)
 
 
 @pytest.mark.parametrize("name", ["delan-structured", "hnn-structured"])

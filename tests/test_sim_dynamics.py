@@ -18,8 +18,14 @@ NEWTON_REL_TOL = 5e-6
 CHRISTOFFEL_REL_TOL = 2e-3
 # forward(inverse(qdd)) = qdd: float32 terms, float64 solve.
 IDENTITY_REL_TOL = 1e-9
-# |E(t) - E(0)| over 10 s at 2 ms with tau = 0 and no damping (J), measured ~1e-8 .. 2.4e-4.
-ENERGY_DRIFT_TOL = {"pendulum2": 1e-4, "cartpole": 2e-5, "furuta": 1e-6, "wam4": 1e-3}
+# |E(t) - E(0)| at 2 ms with tau = 0 and no damping (J), per simulated duration (s):
+# 10 s (2 states, slow step) measured ~1e-8 .. 2.4e-4; 1 s (16 states) measured 7.2e-8 (furuta),
+# 5.8e-7 (cartpole), 6.4e-6 (pendulum2), 3.8e-5 (wam4).
+ENERGY_DRIFT_TOL = {
+    10.0: {"pendulum2": 1e-4, "cartpole": 2e-5, "furuta": 1e-6, "wam4": 1e-3},
+    1.0: {"pendulum2": 3e-5, "cartpole": 3e-6, "furuta": 4e-7, "wam4": 2e-4},
+}
+ENERGY_BATCH = {10.0: 2, 1.0: 16}  # states per run (Newton's cost per step hardly depends on it)
 # power balance: |ΔE - ∫ qdᵀ(tau - D qd) dt| relative to the work done, over 0.1 s (trapezoid, 0.5 ms).
 POWER_REL_TOL = 5e-5  # measured 4e-6 .. 1.1e-5
 
@@ -135,15 +141,17 @@ def test_forward_inverts_inverse(systems, name):
     assert rel_err(s.forward(q, qd, tau), qdd) < IDENTITY_REL_TOL
 
 
+@pytest.mark.parametrize("duration_s", [1.0, pytest.param(10.0, marks=pytest.mark.slow)])
 @pytest.mark.parametrize("name", SYSTEMS)
-def test_energy_conserved_without_torque_or_damping(systems, name):
+def test_energy_conserved_without_torque_or_damping(systems, name, duration_s):
     s = systems[name].with_damping(False)
-    q0, qd0, _ = random_states(s, 2, seed=6)
-    steps = 5000  # 10 s at 2 ms
-    q, qd = s.simulate(q0, qd0, np.zeros((2, steps, s.n_dof)), 0.002)
+    batch = ENERGY_BATCH[duration_s]
+    q0, qd0, _ = random_states(s, batch, seed=6)
+    steps = round(duration_s / 0.002)
+    q, qd = s.simulate(q0, qd0, np.zeros((batch, steps, s.n_dof)), 0.002)
     T, V = s.energy(q.reshape(-1, s.n_dof), qd.reshape(-1, s.n_dof))
-    E = (T + V).reshape(2, steps + 1)
-    assert np.abs(E - E[:, :1]).max() < ENERGY_DRIFT_TOL[name]
+    E = (T + V).reshape(batch, steps + 1)
+    assert np.abs(E - E[:, :1]).max() < ENERGY_DRIFT_TOL[duration_s][name]
 
 
 @pytest.mark.parametrize("name", SYSTEMS)

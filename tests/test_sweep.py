@@ -10,11 +10,15 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
+from figure_checks import assert_png_shows, bars
 
+from experiments import ray_engine
 from experiments.sweep import SweepConfigError, expand_cells, load_sweep_config, read_result, run_sweep
 
 ROOT = Path(__file__).resolve().parents[1]
+FIGURE_RTOL = 1e-12  # a plotted bar vs the same statistic of the per-seed values in results.json
 
 SYSID_SWEEP = """
 [sweep]
@@ -80,7 +84,7 @@ def test_rerun_does_no_work_and_a_corrupt_result_is_recomputed(tmp_path):
 
 
 def test_report_has_the_table_and_the_figure(tmp_path):
-    from experiments.sweep_report import write_report
+    from experiments.sweep_report import FIGURE_DPI, summarise, sweep_figure, write_report
 
     cfg = load_sweep_config(write(tmp_path, SYSID_SWEEP))
     outcome = run_sweep(cfg, tmp_path / "out")
@@ -88,8 +92,38 @@ def test_report_has_the_table_and_the_figure(tmp_path):
     text = report.read_text()
     assert "| pendulum2 | character | sysid | — | 4 |" in text  # two seed groups of two seeds
     assert "![fig_sweep.png](fig_sweep.png)" in text
-    assert (tmp_path / "out" / "fig_sweep.png").stat().st_size > 1000
-    assert len(json.loads(results.read_text())) == 2
+    records = json.loads(results.read_text())
+    assert len(records) == 2
+    fig = sweep_figure(summarise(records))
+    for ax, metric, scale in zip(fig.axes, ("tau_nmse", "vpt_s"), ("log", "linear"), strict=True):
+        per_seed = [v for r in records for v in r["metrics"][metric]["per_seed"]]
+        mean, std = np.mean(per_seed), np.std(per_seed)
+        heights, ends = bars(ax)
+        assert heights == pytest.approx([mean], rel=FIGURE_RTOL), metric
+        assert ends == [
+            (pytest.approx(mean - std, rel=FIGURE_RTOL), pytest.approx(mean + std, rel=FIGURE_RTOL))
+        ]
+        assert [t.get_text() for t in ax.get_xticklabels()] == ["sysid / character"]
+        assert ax.get_yscale() == scale
+    assert_png_shows(tmp_path / "out" / "fig_sweep.png", fig, FIGURE_DPI)
+
+
+def test_sweep_figure_plots_mean_and_std_of_the_finite_seeds_per_cell():
+    from experiments.sweep_report import sweep_figure
+
+    ffnn, sysid = ("pendulum2", "character", "ffnn", "width=16"), ("pendulum2", "character", "sysid", "")
+    table = {sysid: {"tau_nmse": [1e-9, 3e-9]}, ffnn: {"tau_nmse": [1e-3, 3e-3, np.nan], "vpt_s": [1.0, 2.5]}}
+    tau_ax, vpt_ax = sweep_figure(table).axes
+    heights, ends = bars(tau_ax)
+    assert heights == pytest.approx([2e-3, 2e-9], rel=FIGURE_RTOL)  # the NaN seed left out
+    np.testing.assert_allclose(ends, [(1e-3, 3e-3), (1e-9, 3e-9)], rtol=FIGURE_RTOL)  # mean -+ std
+    assert [t.get_text() for t in tau_ax.get_xticklabels()] == [
+        "ffnn / width=16 / character",
+        "sysid / character",
+    ]
+    heights, ends = bars(vpt_ax)
+    assert heights[0] == pytest.approx(1.75, rel=FIGURE_RTOL) and np.isnan(heights[1])  # sysid: no VPT
+    assert ends[0] == pytest.approx((1.0, 2.5), rel=FIGURE_RTOL)
 
 
 @pytest.mark.parametrize(
@@ -125,12 +159,10 @@ def test_unknown_engine_is_named(tmp_path):
 def test_ray_engine_gives_the_local_engines_numbers(tmp_path):
     cfg = load_sweep_config(write(tmp_path, TRAIN_SWEEP.replace("EPOCHS", "3")))
     local = run_sweep(cfg, tmp_path / "local")
-    import ray
-
     try:
         remote = run_sweep(cfg, tmp_path / "ray", engine="ray", workers=2)
     finally:
-        ray.shutdown()
+        ray_engine.shutdown()
     assert not local.failed and not remote.failed
     assert metrics_by_task(remote.records) == metrics_by_task(local.records)
     assert {r["pid"] for r in remote.records}.isdisjoint({os.getpid()})

@@ -527,3 +527,90 @@ def test_recorded_call_sees_in_place_weight_updates(n_states: int) -> None:
     after = _T(rec.run())
     want = _T(wm.inverse(rec.x, rec.v, rec.a))
     assert not torch.equal(before, after) and torch.equal(after, want)
+
+
+# --------------------------------------------------------------------------- controller call
+def _control_reference(ref, q, qd, qdd, tau) -> list[torch.Tensor]:
+    """The outputs of StructuredModel.control from the autograd reference, (q, qd) form of either kind."""
+    hqdd, cor, g = ref.decomposition(q, qd, qdd)
+    hmat = ref.mass_matrix(q)
+    _, c0, g0 = ref.decomposition(q, qd, torch.zeros_like(qd))
+    fwd = torch.linalg.solve(hmat, (tau - c0 - g0)[..., None])[..., 0]
+    kinetic = 0.5 * torch.einsum("sbi,sbij,sbj->sb", qd, hmat, qd)
+    return [fwd, hqdd, cor, g, hqdd + cor + g, hmat, kinetic, ref.potential(q)]
+
+
+def _control_outputs(wm: StructuredModel, s: int, b: int) -> list[wp.array]:
+    n, scalar = wm.n_dof, wm.scalar
+    shapes = [(s, b, n)] * 5 + [(s, b, n, n), (s, b), (s, b)]
+    return [wp.zeros(shape, dtype=scalar) for shape in shapes]
+
+
+@pytest.mark.parametrize("kind", ["lagrangian", "hamiltonian"])
+@pytest.mark.parametrize(
+    ("n", "act", "shared", "width", "b"),
+    [
+        (2, "softplus", False, 32, 3),
+        (4, "tanh", True, 32, 5),
+        (7, "softplus", False, 16, 1),
+        (3, "tanh", False, 12, 4),
+    ],
+    ids=["row-n2-separate", "row-n4-shared", "row-n7", "blocks-width12"],
+)
+@pytest.mark.parametrize("dt", ["f32", "f64"])
+def test_control_matches_reference(
+    kind: str, n: int, act: str, shared: bool, width: int, b: int, dt: str
+) -> None:
+    """Every controller quantity of one call (forward, inverse and its parts, H, T, V; the single-state
+    kernels for widths that are multiples of 16, the lane-block network pass otherwise) equals the
+    autograd reference, for the shared trunk and separate L / V networks of either kind."""
+    dtype = torch.float32 if dt == "f32" else torch.float64
+    ref, wm = _pair(_spec(n, act, shared, width=width), kind, dtype)
+    assert wm._row_control(b) == (width % 16 == 0)
+    q, qd, qdd = _states(2, b, n, seed=21)
+    tau = _states(2, b, n, seed=22)[0]
+    outs = _control_outputs(wm, 2, b)
+    wm.control(*(_W(t.to(dtype)) for t in (q, qd, qdd, tau)), outs)
+    for got, want in zip(outs, _control_reference(ref, q, qd, qdd, tau), strict=True):
+        _close(_T(got), want, dtype)
+
+
+@pytest.mark.parametrize("kind", ["lagrangian", "hamiltonian"])
+def test_recorded_control_of_one_seed_equals_that_seed_of_all(kind: str) -> None:
+    _, wm = _pair(_spec(2, "softplus", width=32), kind, seeds=(3, 4, 5))
+    q, qd, qdd = _states(3, 4, 2, seed=23)
+    everyone, one = wm.recorded_control(4), wm.recorded_control(4, seed=1)
+    for call, sel in ((everyone, slice(None)), (one, slice(1, 2))):
+        for buf, val in zip((call.q, call.qd, call.qdd, call.tau), (q, qd, qdd, qdd), strict=True):
+            wp.copy(buf, _W(val[sel].contiguous()))
+        call.run()
+    for a, b in zip(one.outputs, everyone.outputs, strict=True):
+        assert a.shape[0] == 1 and torch.equal(_T(a)[0], _T(b)[1])
+
+
+def test_recorded_control_sees_in_place_weight_updates() -> None:
+    """The one-seed call runs on views of the stack's weights: updates in place are seen."""
+    ref, wm = _pair(_spec(2, "softplus", width=32), "lagrangian")
+    call = wm.recorded_control(1, seed=0)
+    vals = [*_states(1, 1, 2, seed=24), _states(1, 1, 2, seed=25)[0]]
+    for buf, val in zip((call.q, call.qd, call.qdd, call.tau), vals, strict=True):
+        wp.copy(buf, _W(val))
+    call.run()
+    before = _T(call.tau_out)
+    wm.params["trunk_w1"].assign(wm.params["trunk_w1"].numpy() * 1.5)
+    call.run()
+    assert not torch.equal(before, _T(call.tau_out))
+    outs = _control_outputs(wm.seed_model(0), 1, 1)
+    wm.seed_model(0).control(call.q, call.qd, call.qdd, call.tau, outs)
+    assert torch.equal(_T(outs[4]), _T(call.tau_out))
+
+
+def test_control_refuses_bad_outputs_and_seeds() -> None:
+    _, wm = _pair(_spec(2, "softplus", width=32), "lagrangian")
+    q = _W(torch.zeros(2, 1, 2, dtype=torch.float64))
+    with pytest.raises(KernelShapeError, match="8 outputs"):
+        wm.control(q, q, q, q, _control_outputs(wm, 2, 1)[:7])
+    with pytest.raises(KernelShapeError, match="shape"):
+        wm.control(q, q, q, q, _control_outputs(wm, 2, 2))
+    with pytest.raises(KernelShapeError, match="out of range"):
+        wm.seed_model(2)

@@ -156,3 +156,24 @@ def _lt_times(
         for i in range(j, n):
             v = v + _chol_l(lz, s, b, i, j, n, alpha, eps) * x[s, b, i]
         vec_ws[s, b, row, j] = v
+
+
+@wp.func
+def _pd_matrix(
+    lz: wp.array3d(dtype=Any),
+    s: int,
+    b: int,
+    n: int,
+    alpha: Any,
+    eps: Any,
+    m_out: wp.array4d(dtype=Any),
+):
+    """m_out[s, b] <- L L^T + eps I (H for DeLaN, H^-1 for HNN), the full symmetric matrix."""
+    for i in range(n):
+        for j in range(n):
+            mij = lz.dtype(0.0)
+            for k in range(wp.min(i, j) + 1):
+                mij = mij + _chol_l(lz, s, b, i, k, n, alpha, eps) * _chol_l(lz, s, b, j, k, n, alpha, eps)
+            if i == j:
+                mij = mij + eps
+            m_out[s, b, i, j] = mij

@@ -108,8 +108,8 @@ def ham_forward_bwd_kernel(
         adj_vjz_out[s, b, i, v_row] = adj_vjz_out[s, b, i, v_row] + zero - ai
 
 
-@wp.kernel
-def ham_decomposition_kernel(
+@wp.func
+def _ham_decomposition_state(
     lz_in: wp.array3d(dtype=Any),
     ljz_in: wp.array4d(dtype=Any),
     vjz_in: wp.array4d(dtype=Any),
@@ -124,14 +124,16 @@ def ham_decomposition_kernel(
     c_out: wp.array3d(dtype=Any),
     g_out: wp.array3d(dtype=Any),
     tau_out: wp.array3d(dtype=Any),
+    s: int,
+    b: int,
 ):
-    """Lagrangian decomposition tau = H qdd + c + g of the structured Hamiltonian, H = (L L^T + eps I)^-1,
-    each [S, B, n]; thread per (s, b).
+    """Lagrangian decomposition tau = H qdd + c + g of the structured Hamiltonian at state (s, b),
+    H = (L L^T + eps I)^-1.
 
     With p = H qd and Ld = sum_k dL/dq_k qd_k: c = -H (Ld L^T p + L Ld^T p) + y, where
     y_k = p^T dL/dq_k L^T p = 1/2 p^T dH^-1/dq_k p (H-dot qd = -H (d/dt H^-1) p; -1/2 qd^T dH/dq_k qd = y_k).
-    vec_ws rows: 0 p, 1 H qdd, 2 u = L^T p, 3 w = Ld^T p, 4 -H (Ld u + L w)."""
-    s, b = wp.tid()
+    vec_ws rows: 0 p, 1 H qdd, 2 u = L^T p, 3 w = Ld^T p, 4 -H (Ld u + L w); ch_ws the Cholesky
+    factor of H^-1 (both left for the caller)."""
     n = qd_in.shape[2]
     alpha = hyper_in[0]
     eps = hyper_in[1]
@@ -183,3 +185,91 @@ def ham_decomposition_kernel(
         c_out[s, b, k] = c
         g_out[s, b, k] = g
         tau_out[s, b, k] = hq + c + g
+
+
+@wp.kernel
+def ham_decomposition_kernel(
+    lz_in: wp.array3d(dtype=Any),
+    ljz_in: wp.array4d(dtype=Any),
+    vjz_in: wp.array4d(dtype=Any),
+    v_row: int,
+    hyper_in: wp.array(dtype=Any),
+    qd_in: wp.array3d(dtype=Any),
+    qdd_in: wp.array3d(dtype=Any),
+    ld_ws: wp.array4d(dtype=Any),
+    ch_ws: wp.array4d(dtype=Any),
+    vec_ws: wp.array4d(dtype=Any),
+    hqdd_out: wp.array3d(dtype=Any),
+    c_out: wp.array3d(dtype=Any),
+    g_out: wp.array3d(dtype=Any),
+    tau_out: wp.array3d(dtype=Any),
+):
+    """Lagrangian decomposition tau = H qdd + c + g of the structured Hamiltonian, H = (L L^T + eps I)^-1,
+    each [S, B, n] (see _ham_decomposition_state); thread per (s, b)."""
+    s, b = wp.tid()
+    _ham_decomposition_state(
+        lz_in, ljz_in, vjz_in, v_row, hyper_in, qd_in, qdd_in, ld_ws, ch_ws, vec_ws, hqdd_out, c_out,
+        g_out, tau_out, s, b,
+    )  # fmt: skip
+
+
+@wp.func
+def _ham_control_state(
+    lz_in: wp.array3d(dtype=Any),
+    ljz_in: wp.array4d(dtype=Any),
+    vz_in: wp.array3d(dtype=Any),
+    vjz_in: wp.array4d(dtype=Any),
+    v_row: int,
+    hyper_in: wp.array(dtype=Any),
+    qd_in: wp.array3d(dtype=Any),
+    qdd_in: wp.array3d(dtype=Any),
+    tau_in: wp.array3d(dtype=Any),
+    ld_ws: wp.array4d(dtype=Any),
+    ch_ws: wp.array4d(dtype=Any),
+    vec_ws: wp.array4d(dtype=Any),
+    qdd_out: wp.array3d(dtype=Any),
+    hqdd_out: wp.array3d(dtype=Any),
+    c_out: wp.array3d(dtype=Any),
+    g_out: wp.array3d(dtype=Any),
+    tau_out: wp.array3d(dtype=Any),
+    h_out: wp.array4d(dtype=Any),
+    t_out: wp.array2d(dtype=Any),
+    pot_out: wp.array2d(dtype=Any),
+    s: int,
+    b: int,
+):
+    """Every controller quantity of the structured Hamiltonian in (q, qd) coordinates at state
+    (s, b): the decomposition tau = H qdd + c + g for the given qdd, the forward model
+    qdd = H^-1 (tau - c - g) = (L L^T + eps I)(tau - c - g) for the given tau, H = (L L^T + eps I)^-1,
+    T = 1/2 qd^T p (p = H qd) and V."""
+    _ham_decomposition_state(
+        lz_in, ljz_in, vjz_in, v_row, hyper_in, qd_in, qdd_in, ld_ws, ch_ws, vec_ws, hqdd_out, c_out,
+        g_out, tau_out, s, b,
+    )  # fmt: skip
+    n = qd_in.shape[2]
+    alpha = hyper_in[0]
+    eps = hyper_in[1]
+    t = lz_in.dtype(0.0)
+    for i in range(n):
+        t = t + qd_in[s, b, i] * vec_ws[s, b, 0, i]
+    t_out[s, b] = lz_in.dtype(0.5) * t
+    pot_out[s, b] = vz_in[s, b, v_row]
+    for j in range(n):  # H e_j by Cholesky solves of H^-1 (row 5)
+        for i in range(n):
+            vec_ws[s, b, 5, i] = lz_in.dtype(0.0)
+        vec_ws[s, b, 5, j] = lz_in.dtype(1.0)
+        _chol_solve_row(ch_ws, s, b, n, vec_ws, 5)
+        for i in range(n):
+            h_out[s, b, i, j] = vec_ws[s, b, 5, i]
+    for i in range(n):  # r = tau - c - g (row 6), then L^T r (row 2)
+        vec_ws[s, b, 6, i] = tau_in[s, b, i] - c_out[s, b, i] - g_out[s, b, i]
+    for j in range(n):
+        u = lz_in.dtype(0.0)
+        for i in range(j, n):
+            u = u + _chol_l(lz_in, s, b, i, j, n, alpha, eps) * vec_ws[s, b, 6, i]
+        vec_ws[s, b, 2, j] = u
+    for i in range(n):
+        a = eps * vec_ws[s, b, 6, i]
+        for j in range(i + 1):
+            a = a + _chol_l(lz_in, s, b, i, j, n, alpha, eps) * vec_ws[s, b, 2, j]
+        qdd_out[s, b, i] = a

@@ -34,6 +34,7 @@ from warp_kernels.cholesky import (
     _chol_l,
     _chol_solve_row,
     _lt_times,
+    _pd_matrix,
 )
 from warp_kernels.hamiltonian_kernels import (
     ham_decomposition_kernel,
@@ -444,15 +445,7 @@ def pd_matrix_energy_kernel(
     for i in range(n):
         vi = v_in[s, b, i]
         t = t + eps * vi * vi
-        for j in range(n):
-            mij = lz_in.dtype(0.0)
-            for k in range(wp.min(i, j) + 1):
-                mij = mij + _chol_l(lz_in, s, b, i, k, n, alpha, eps) * _chol_l(
-                    lz_in, s, b, j, k, n, alpha, eps
-                )
-            if i == j:
-                mij = mij + eps
-            m_out[s, b, i, j] = mij
+    _pd_matrix(lz_in, s, b, n, alpha, eps, m_out)
     for j in range(n):
         u = lz_in.dtype(0.0)
         for i in range(j, n):

@@ -1,4 +1,8 @@
-"""Single-state kernels of the shared-trunk depth-2 DeLaN: control-loop latency.
+"""Controller kernels of the structured DeLaN / HNN: every quantity a controller needs per state
+(``_control_state``: the forward model, the inverse model with its parts H qdd, c, g, the mass matrix
+H, T and V, in (q, qd) coordinates for both kinds), after a lane-block network pass
+(``control_kernel``) or, for control-loop latency, with the depth-2 networks evaluated one state per
+thread (``row_control_kernel``, also the single-state path of the forward and inverse models).
 
 The lane-block kernels (:mod:`warp_kernels.network_kernels`) put 16 *states* in each lane vector,
 so one state costs as much as sixteen. Here one thread evaluates one state, and the lanes run along
@@ -9,7 +13,7 @@ activation and the tangents ``act'(z) W jx`` are computed on. The first layer (n
 scalar. Per-state scratch: features ``x [S, B, n_in]``, ``jx [S, B, n, n_in]``; hidden layers
 ``h [S, B, G]``, ``jh [S, B, n, G]`` lane vectors (``G = width / 16``). The head rows and their
 tangents are written in the layout of ``unpack_blk_kernel`` (with the cached ``L_ii`` and sigmoid
-rows), then the per-state dynamics functions of :mod:`warp_kernels.kernels` run on them. Forward only.
+rows), then ``_control_state`` runs on them. Forward only.
 """
 
 from __future__ import annotations
@@ -18,12 +22,139 @@ from typing import Any
 
 import warp as wp
 
-from warp_kernels.kernels import _lag_decomposition_state, _lag_forward_state, make_overloads
+from warp_kernels.cholesky import _chol_factor_h, _chol_solve_row, _pd_matrix
+from warp_kernels.hamiltonian_kernels import _ham_control_state
+from warp_kernels.kernels import _lag_decomposition_state, make_overloads
 from warp_kernels.network_kernels import CPU_FLAGS, LANES, _act_slope_vec, _sigmoid, _softplus
 
 wp.set_module_options({"enable_backward": False, "cpu_compiler_flags": CPU_FLAGS})
 
 
+# ----------------------------------------------------------------------------- controller quantities
+@wp.func
+def _lag_control_state(
+    lz_in: wp.array3d(dtype=Any),
+    ljz_in: wp.array4d(dtype=Any),
+    vz_in: wp.array3d(dtype=Any),
+    vjz_in: wp.array4d(dtype=Any),
+    v_row: int,
+    hyper_in: wp.array(dtype=Any),
+    qd_in: wp.array3d(dtype=Any),
+    qdd_in: wp.array3d(dtype=Any),
+    tau_in: wp.array3d(dtype=Any),
+    ld_ws: wp.array4d(dtype=Any),
+    ch_ws: wp.array4d(dtype=Any),
+    vec_ws: wp.array4d(dtype=Any),
+    qdd_out: wp.array3d(dtype=Any),
+    hqdd_out: wp.array3d(dtype=Any),
+    c_out: wp.array3d(dtype=Any),
+    g_out: wp.array3d(dtype=Any),
+    tau_out: wp.array3d(dtype=Any),
+    h_out: wp.array4d(dtype=Any),
+    t_out: wp.array2d(dtype=Any),
+    pot_out: wp.array2d(dtype=Any),
+    s: int,
+    b: int,
+):
+    """Every controller quantity of the structured Lagrangian at state (s, b), from one network pass:
+    the decomposition tau = H qdd + c + g for the given qdd, the forward model
+    qdd = H^-1 (tau - c - g) for the given tau (Cholesky solve), H = L L^T + eps I,
+    T = 1/2 qd^T H qd and V."""
+    _lag_decomposition_state(
+        lz_in, ljz_in, vjz_in, v_row, hyper_in, qd_in, qdd_in, ld_ws, vec_ws, hqdd_out, c_out, g_out,
+        tau_out, s, b,
+    )  # fmt: skip
+    n = qd_in.shape[2]
+    alpha = hyper_in[0]
+    eps = hyper_in[1]
+    t = lz_in.dtype(0.0)
+    for i in range(n):  # T = 1/2 (|L^T qd|^2 + eps |qd|^2), L^T qd in row 0 (from _lag_setup)
+        u = vec_ws[s, b, 0, i]
+        t = t + u * u + eps * qd_in[s, b, i] * qd_in[s, b, i]
+        vec_ws[s, b, 6, i] = tau_in[s, b, i] - c_out[s, b, i] - g_out[s, b, i]
+    t_out[s, b] = lz_in.dtype(0.5) * t
+    pot_out[s, b] = vz_in[s, b, v_row]
+    _pd_matrix(lz_in, s, b, n, alpha, eps, h_out)
+    _chol_factor_h(lz_in, s, b, n, alpha, eps, ch_ws)
+    _chol_solve_row(ch_ws, s, b, n, vec_ws, 6)
+    for i in range(n):
+        qdd_out[s, b, i] = vec_ws[s, b, 6, i]
+
+
+@wp.func
+def _control_state(
+    kind: int,
+    lz_in: wp.array3d(dtype=Any),
+    ljz_in: wp.array4d(dtype=Any),
+    vz_in: wp.array3d(dtype=Any),
+    vjz_in: wp.array4d(dtype=Any),
+    v_row: int,
+    hyper_in: wp.array(dtype=Any),
+    qd_in: wp.array3d(dtype=Any),
+    qdd_in: wp.array3d(dtype=Any),
+    tau_in: wp.array3d(dtype=Any),
+    ld_ws: wp.array4d(dtype=Any),
+    ch_ws: wp.array4d(dtype=Any),
+    vec_ws: wp.array4d(dtype=Any),
+    qdd_out: wp.array3d(dtype=Any),
+    hqdd_out: wp.array3d(dtype=Any),
+    c_out: wp.array3d(dtype=Any),
+    g_out: wp.array3d(dtype=Any),
+    tau_out: wp.array3d(dtype=Any),
+    h_out: wp.array4d(dtype=Any),
+    t_out: wp.array2d(dtype=Any),
+    pot_out: wp.array2d(dtype=Any),
+    s: int,
+    b: int,
+):
+    """_lag_control_state (kind 0, DeLaN) or _ham_control_state (kind 1, HNN) of state (s, b)."""
+    if kind == 0:
+        _lag_control_state(
+            lz_in, ljz_in, vz_in, vjz_in, v_row, hyper_in, qd_in, qdd_in, tau_in, ld_ws, ch_ws, vec_ws,
+            qdd_out, hqdd_out, c_out, g_out, tau_out, h_out, t_out, pot_out, s, b,
+        )  # fmt: skip
+    else:
+        _ham_control_state(
+            lz_in, ljz_in, vz_in, vjz_in, v_row, hyper_in, qd_in, qdd_in, tau_in, ld_ws, ch_ws, vec_ws,
+            qdd_out, hqdd_out, c_out, g_out, tau_out, h_out, t_out, pot_out, s, b,
+        )  # fmt: skip
+
+
+@wp.kernel
+def control_kernel(
+    kind: int,
+    lz_in: wp.array3d(dtype=Any),
+    ljz_in: wp.array4d(dtype=Any),
+    vz_in: wp.array3d(dtype=Any),
+    vjz_in: wp.array4d(dtype=Any),
+    v_row: int,
+    hyper_in: wp.array(dtype=Any),
+    qd_in: wp.array3d(dtype=Any),
+    qdd_in: wp.array3d(dtype=Any),
+    tau_in: wp.array3d(dtype=Any),
+    ld_ws: wp.array4d(dtype=Any),
+    ch_ws: wp.array4d(dtype=Any),
+    vec_ws: wp.array4d(dtype=Any),
+    qdd_out: wp.array3d(dtype=Any),
+    hqdd_out: wp.array3d(dtype=Any),
+    c_out: wp.array3d(dtype=Any),
+    g_out: wp.array3d(dtype=Any),
+    tau_out: wp.array3d(dtype=Any),
+    h_out: wp.array4d(dtype=Any),
+    t_out: wp.array2d(dtype=Any),
+    pot_out: wp.array2d(dtype=Any),
+):
+    """Every controller quantity (_control_state) from the head outputs of a network pass, in (q, qd)
+    coordinates for both kinds: qdd, H qdd, c, g, tau [S, B, n], H [S, B, n, n], T, V [S, B];
+    thread per (s, b)."""
+    s, b = wp.tid()
+    _control_state(
+        kind, lz_in, ljz_in, vz_in, vjz_in, v_row, hyper_in, qd_in, qdd_in, tau_in, ld_ws, ch_ws, vec_ws,
+        qdd_out, hqdd_out, c_out, g_out, tau_out, h_out, t_out, pot_out, s, b,
+    )  # fmt: skip
+
+
+# ----------------------------------------------------------------------------- single-state network
 @wp.func
 def _row_features(
     s: int,
@@ -98,14 +229,12 @@ def _row_dot(
     o: int,
     w_blk_in: wp.array3d(dtype=Any),
     x_blk_in: wp.array(dtype=Any),
-    one: Any,
-    zero: Any,
 ):
     """Row o of W (as in / 16 lane vectors) times the lane-vector input x: a scalar."""
-    acc = zero
-    for j in range(w_blk_in.shape[2]):
-        acc = acc + wp.cw_mul(w_blk_in[s, o, j], x_blk_in[j])
-    return wp.dot(acc, one)
+    acc = wp.dot(w_blk_in[s, o, 0], x_blk_in[0])
+    for j in range(1, w_blk_in.shape[2]):
+        acc = acc + wp.dot(w_blk_in[s, o, j], x_blk_in[j])
+    return acc
 
 
 @wp.func
@@ -126,19 +255,18 @@ def _row_layer_wide(
     rows = w_blk_in.shape[1]
     n = jx_blk_in.shape[2]
     one = ones_blk_in[0]
-    zero = one * b_in.dtype(0.0)
     for g in range(h_blk_out.shape[2]):
         z = one
         for lane in range(wp.static(LANES)):
             o = wp.min(g * LANES + lane, rows - 1)
-            z[lane] = b_in[s, o] + _row_dot(s, o, w_blk_in, x_blk_in[s, b], one, zero)
+            z[lane] = b_in[s, o] + _row_dot(s, o, w_blk_in, x_blk_in[s, b])
         h, da = _act_slope_vec(z, act)
         h_blk_out[s, b, g] = h
         for k in range(n):
             jz = one
             for lane in range(wp.static(LANES)):
                 o = wp.min(g * LANES + lane, rows - 1)
-                jz[lane] = _row_dot(s, o, w_blk_in, jx_blk_in[s, b, k], one, zero)
+                jz[lane] = _row_dot(s, o, w_blk_in, jx_blk_in[s, b, k])
             jh_blk_out[s, b, k, g] = wp.cw_mul(da, jz)
 
 
@@ -150,17 +278,14 @@ def _row_head(
     b_in: wp.array2d(dtype=Any),
     x_blk_in: wp.array3d(dtype=Any),
     jx_blk_in: wp.array4d(dtype=Any),
-    ones_blk_in: wp.array(dtype=Any),
     head_out: wp.array3d(dtype=Any),
     jhead_out: wp.array4d(dtype=Any),
 ):
     """The identity head: per-state rows head_out[s, b, :rows] and tangents jhead_out[s, b]."""
-    one = ones_blk_in[0]
-    zero = one * b_in.dtype(0.0)
     for r in range(w_blk_in.shape[1]):
-        head_out[s, b, r] = b_in[s, r] + _row_dot(s, r, w_blk_in, x_blk_in[s, b], one, zero)
+        head_out[s, b, r] = b_in[s, r] + _row_dot(s, r, w_blk_in, x_blk_in[s, b])
         for k in range(jx_blk_in.shape[2]):
-            jhead_out[s, b, k, r] = _row_dot(s, r, w_blk_in, jx_blk_in[s, b, k], one, zero)
+            jhead_out[s, b, k, r] = _row_dot(s, r, w_blk_in, jx_blk_in[s, b, k])
 
 
 @wp.func
@@ -195,7 +320,7 @@ def _row_network(
     _row_layer_wide(
         s, b, w1_blk_in, b1_in, h0_blk_ws, jh0_blk_ws, ones_blk_in, act, h1_blk_ws, jh1_blk_ws
     )  # fmt: skip
-    _row_head(s, b, wh_blk_in, bh_in, h1_blk_ws, jh1_blk_ws, ones_blk_in, head_out, jhead_out)
+    _row_head(s, b, wh_blk_in, bh_in, h1_blk_ws, jh1_blk_ws, head_out, jhead_out)
     rows = jhead_out.shape[3]
     alpha = hyper_in[0]
     for i in range(n_diag):
@@ -205,92 +330,73 @@ def _row_network(
 
 
 @wp.kernel
-def row_lag_forward_kernel(
-    q_in: wp.array3d(dtype=Any),
+def row_control_kernel(
+    kind: int,
+    two_nets: int,
     sincos_in: wp.array(dtype=wp.int32),
     ones_blk_in: wp.array(dtype=Any),
     hyper_in: wp.array(dtype=Any),
-    n_diag: int,
     act: int,
-    w0_in: wp.array3d(dtype=Any),
-    b0_in: wp.array2d(dtype=Any),
-    w1_blk_in: wp.array3d(dtype=Any),
-    b1_in: wp.array2d(dtype=Any),
-    wh_blk_in: wp.array3d(dtype=Any),
-    bh_in: wp.array2d(dtype=Any),
+    lw0_in: wp.array3d(dtype=Any),
+    lb0_in: wp.array2d(dtype=Any),
+    lw1_blk_in: wp.array3d(dtype=Any),
+    lb1_in: wp.array2d(dtype=Any),
+    lwh_blk_in: wp.array3d(dtype=Any),
+    lbh_in: wp.array2d(dtype=Any),
+    vw0_in: wp.array3d(dtype=Any),
+    vb0_in: wp.array2d(dtype=Any),
+    vw1_blk_in: wp.array3d(dtype=Any),
+    vb1_in: wp.array2d(dtype=Any),
+    vwh_blk_in: wp.array3d(dtype=Any),
+    vbh_in: wp.array2d(dtype=Any),
+    v_row: int,
+    q_in: wp.array3d(dtype=Any),
+    qd_in: wp.array3d(dtype=Any),
+    qdd_in: wp.array3d(dtype=Any),
+    tau_in: wp.array3d(dtype=Any),
     x_ws: wp.array3d(dtype=Any),
     jx_ws: wp.array4d(dtype=Any),
     h0_blk_ws: wp.array3d(dtype=Any),
     jh0_blk_ws: wp.array4d(dtype=Any),
     h1_blk_ws: wp.array3d(dtype=Any),
     jh1_blk_ws: wp.array4d(dtype=Any),
-    head_out: wp.array3d(dtype=Any),
-    jhead_out: wp.array4d(dtype=Any),
-    v_row: int,
-    qd_in: wp.array3d(dtype=Any),
-    tau_in: wp.array3d(dtype=Any),
+    lhead_ws: wp.array3d(dtype=Any),
+    ljhead_ws: wp.array4d(dtype=Any),
+    vhead_ws: wp.array3d(dtype=Any),
+    vjhead_ws: wp.array4d(dtype=Any),
     ld_ws: wp.array4d(dtype=Any),
     ch_ws: wp.array4d(dtype=Any),
     vec_ws: wp.array4d(dtype=Any),
     qdd_out: wp.array3d(dtype=Any),
-):
-    """Shared-trunk depth-2 DeLaN forward model qdd [S, B, n] of one state per thread (s, b)."""
-    s, b = wp.tid()
-    _row_network(
-        s, b, q_in, sincos_in, ones_blk_in, hyper_in, n_diag, act, w0_in, b0_in, w1_blk_in, b1_in,
-        wh_blk_in, bh_in, x_ws, jx_ws, h0_blk_ws, jh0_blk_ws, h1_blk_ws, jh1_blk_ws, head_out,
-        jhead_out,
-    )  # fmt: skip
-    _lag_forward_state(
-        head_out, jhead_out, jhead_out, v_row, hyper_in, qd_in, tau_in, ld_ws, ch_ws, vec_ws, qdd_out,
-        s, b,
-    )  # fmt: skip
-
-
-@wp.kernel
-def row_lag_decomposition_kernel(
-    q_in: wp.array3d(dtype=Any),
-    sincos_in: wp.array(dtype=wp.int32),
-    ones_blk_in: wp.array(dtype=Any),
-    hyper_in: wp.array(dtype=Any),
-    n_diag: int,
-    act: int,
-    w0_in: wp.array3d(dtype=Any),
-    b0_in: wp.array2d(dtype=Any),
-    w1_blk_in: wp.array3d(dtype=Any),
-    b1_in: wp.array2d(dtype=Any),
-    wh_blk_in: wp.array3d(dtype=Any),
-    bh_in: wp.array2d(dtype=Any),
-    x_ws: wp.array3d(dtype=Any),
-    jx_ws: wp.array4d(dtype=Any),
-    h0_blk_ws: wp.array3d(dtype=Any),
-    jh0_blk_ws: wp.array4d(dtype=Any),
-    h1_blk_ws: wp.array3d(dtype=Any),
-    jh1_blk_ws: wp.array4d(dtype=Any),
-    head_out: wp.array3d(dtype=Any),
-    jhead_out: wp.array4d(dtype=Any),
-    v_row: int,
-    qd_in: wp.array3d(dtype=Any),
-    qdd_in: wp.array3d(dtype=Any),
-    ld_ws: wp.array4d(dtype=Any),
-    vec_ws: wp.array4d(dtype=Any),
     hqdd_out: wp.array3d(dtype=Any),
     c_out: wp.array3d(dtype=Any),
     g_out: wp.array3d(dtype=Any),
     tau_out: wp.array3d(dtype=Any),
+    h_out: wp.array4d(dtype=Any),
+    t_out: wp.array2d(dtype=Any),
+    pot_out: wp.array2d(dtype=Any),
 ):
-    """Shared-trunk depth-2 DeLaN inverse model tau = H qdd + c + g (and its parts) of one state
-    per thread (s, b)."""
+    """Every controller quantity of a depth-2 structured DeLaN (kind 0) or HNN (kind 1) at one state
+    per thread (s, b), in (q, qd) coordinates: the network(s) once -- the shared trunk (two_nets 0:
+    the l* weights, V at head row v_row) or the L and V networks (two_nets 1) -- then the forward model
+    qdd [S, B, n] for tau_in, the decomposition H qdd, c, g and tau = their sum for qdd_in, H
+    [S, B, n, n], T and V [S, B] (kernels._control_state)."""
     s, b = wp.tid()
+    n = q_in.shape[2]
     _row_network(
-        s, b, q_in, sincos_in, ones_blk_in, hyper_in, n_diag, act, w0_in, b0_in, w1_blk_in, b1_in,
-        wh_blk_in, bh_in, x_ws, jx_ws, h0_blk_ws, jh0_blk_ws, h1_blk_ws, jh1_blk_ws, head_out,
-        jhead_out,
+        s, b, q_in, sincos_in, ones_blk_in, hyper_in, n, act, lw0_in, lb0_in, lw1_blk_in, lb1_in,
+        lwh_blk_in, lbh_in, x_ws, jx_ws, h0_blk_ws, jh0_blk_ws, h1_blk_ws, jh1_blk_ws, lhead_ws, ljhead_ws,
     )  # fmt: skip
-    _lag_decomposition_state(
-        head_out, jhead_out, jhead_out, v_row, hyper_in, qd_in, qdd_in, ld_ws, vec_ws, hqdd_out, c_out,
-        g_out, tau_out, s, b,
+    if two_nets != 0:
+        _row_network(
+            s, b, q_in, sincos_in, ones_blk_in, hyper_in, 0, act, vw0_in, vb0_in, vw1_blk_in, vb1_in,
+            vwh_blk_in, vbh_in, x_ws, jx_ws, h0_blk_ws, jh0_blk_ws, h1_blk_ws, jh1_blk_ws, vhead_ws,
+            vjhead_ws,
+        )  # fmt: skip
+    _control_state(
+        kind, lhead_ws, ljhead_ws, vhead_ws, vjhead_ws, v_row, hyper_in, qd_in, qdd_in, tau_in, ld_ws,
+        ch_ws, vec_ws, qdd_out, hqdd_out, c_out, g_out, tau_out, h_out, t_out, pot_out, s, b,
     )  # fmt: skip
 
 
-OVERLOADS = make_overloads((row_lag_forward_kernel, row_lag_decomposition_kernel))
+OVERLOADS = make_overloads((control_kernel, row_control_kernel))

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import threading
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -22,6 +21,7 @@ from warp_kernels import kernels as K
 from warp_kernels import lane_dynamics as LD
 from warp_kernels import network_kernels as NK
 from warp_kernels import row_kernels as RK
+from warp_kernels.buffers import ControlCall, NetBuffers, RecordedCall, RowWorkspace, Workspace
 from warp_kernels.errors import KernelShapeError
 from warp_kernels.spec import MLPSpec, head_size, net_names, param_shapes
 
@@ -51,80 +51,6 @@ def check_array(name: str, arr: Any, shape: tuple[int, ...], scalar: Any) -> Non
         raise KernelShapeError(f"{name} must have dtype {scalar.__name__}, got {arr.dtype.__name__}")
 
 
-@dataclass
-class _NetBuffers:
-    """One network's buffers. Per layer, in lane blocks (values [S, NB, rows], tangents
-    [S, NB, n, rows] of LANES-vectors): pre-activation z, jz; output h, jh; adjoints adj_z, adj_jz.
-    The head output and its adjoint also per state: head [S, B, rows (+ 2 n cached diagonal rows
-    for a Cholesky head)], jhead [S, B, n, rows]."""
-
-    z: list[wp.array]
-    jz: list[wp.array]
-    h: list[wp.array]
-    jh: list[wp.array]
-    adj_z: list[wp.array]
-    adj_jz: list[wp.array]
-    head: wp.array
-    jhead: wp.array
-    adj_head: wp.array
-    adj_jhead: wp.array
-
-
-@dataclass
-class Workspace:
-    """Scratch arrays for S x B states (network activations, tangents, adjoints, top-level)."""
-
-    n_blocks: int
-    x: wp.array
-    jx: wp.array
-    adj_x: wp.array
-    adj_jx: wp.array
-    nets: dict[str, _NetBuffers]
-    ld: wp.array
-    ch: wp.array
-    vec: wp.array
-    zeros: wp.array
-    adj_q: wp.array
-    adj_v: wp.array
-    adj_tau: wp.array
-    ld_blk: wp.array
-    ch_blk: wp.array
-    dyn_blk: wp.array
-    tmp: list[wp.array] = field(default_factory=list)
-
-
-@dataclass
-class RowWorkspace:
-    """Lane-vector weight views and per-state scratch of the single-state path (``row_kernels``)."""
-
-    views: list[wp.array]
-    scratch: list[wp.array]
-    head: wp.array
-    jhead: wp.array
-    ld: wp.array
-    ch: wp.array
-    vec: wp.array
-    tmp: list[wp.array]
-
-
-@dataclass
-class RecordedCall:
-    """A captured evaluation over fixed buffers (see ``StructuredModel.recorded``).
-
-    For the Hamiltonian "forward", ``out`` is pdot and ``other`` qdot."""
-
-    x: wp.array
-    v: wp.array
-    a: wp.array
-    out: wp.array
-    other: wp.array
-    graph: Any
-
-    def run(self) -> wp.array:
-        wp.capture_launch(self.graph)
-        return self.out
-
-
 class StructuredModel:
     """Structured DeLaN (``kind="lagrangian"``) or HNN (``kind="hamiltonian"``) on Warp arrays.
 
@@ -137,10 +63,12 @@ class StructuredModel:
     # network and (per-state) dynamics in one launch (saves a launch, ~5 us); the forward model of
     # that network always runs fused, its dynamics on lane vectors (lane_dynamics).
     fuse_dynamics_max_states = 64
-    # Depth-2 shared-trunk DeLaN with at most this many states per seed: one thread per state with
-    # the lane vectors over a layer's rows (row_kernels), instead of 16 states per lane vector of
-    # which all but B are padding (control-loop latency).
+    # Depth-2 DeLaN (width a multiple of 16) with at most this many states per seed: forward and
+    # inverse run one thread per state with the lane vectors over a layer's rows (row_kernels),
+    # instead of 16 states per lane vector of which all but B are padding (control-loop latency).
     row_path_max_states = 2
+    # ... and ``control`` (every controller quantity, either kind) with at most this many states.
+    row_control_max_states = 8
 
     def __init__(
         self,
@@ -180,6 +108,7 @@ class StructuredModel:
         ones = np.ones((1, NK.LANES), dtype=np.float32 if self.scalar == wp.float32 else np.float64)
         self._ones = wp.array(ones, dtype=self._vec, device=self.device)
         self._ws: dict[tuple[int, int], Workspace] = {}
+        self._seed_models: dict[int, StructuredModel] = {}
         # Integrator steps of warp_kernels.rollout per (kind of step, B, method, h, ...): fixed
         # buffers and, on the CPU, their captured Warp graphs (so a model is not thread-safe).
         self.graph_cache: dict[tuple[Any, ...], Any] = {}
@@ -216,6 +145,39 @@ class StructuredModel:
         call()  # allocates the workspaces outside the capture
         return RecordedCall(x, v, a, out, other, capture_graph(self.device, call))
 
+    def recorded_control(self, n_states: int = 1, seed: int | None = None) -> ControlCall:
+        """Capture ``control`` on fixed buffers: everything a controller needs per tick in one replay.
+
+        ``seed``: evaluate that seed alone (buffers ``[1, n_states, ...]``, on ``seed_model(seed)``),
+        or every seed (None, ``[S, n_states, ...]``: ensembles). Write ``q, qd, qdd, tau``, call
+        ``.run()``, read the outputs (see ControlCall). The weights are read at each run."""
+        model = self if seed is None else self.seed_model(seed)
+        s, b, n = model.n_seeds, int(n_states), self.n_dof
+
+        def z(*shape: int) -> wp.array:
+            return wp.zeros(shape, dtype=self.scalar, device=self.device)
+
+        ins = [z(s, b, n) for _ in range(4)]
+        outs = [z(s, b, n) for _ in range(5)] + [z(s, b, n, n), z(s, b), z(s, b)]
+
+        def call() -> None:
+            model.control(*ins, outs)
+
+        call()  # allocates the workspaces outside the capture
+        return ControlCall(*ins, *outs, capture_graph(self.device, call))
+
+    def seed_model(self, seed: int) -> StructuredModel:
+        """Seed ``seed`` alone as a one-seed StructuredModel on views of this model's weights and
+        gradients (no copy: in-place updates are seen); cached."""
+        if not -self.n_seeds <= seed < self.n_seeds:
+            raise KernelShapeError(f"seed {seed} out of range for {self.n_seeds} seeds")
+        seed %= self.n_seeds
+        if seed not in self._seed_models:
+            one = {k: v[seed : seed + 1] for k, v in self.params.items()}
+            grads = {k: v[seed : seed + 1] for k, v in self.grads.items()}
+            self._seed_models[seed] = StructuredModel(self.spec, one, self.kind, grads)
+        return self._seed_models[seed]
+
     def zero_grads(self) -> None:
         for g in self.grads.values():
             g.zero_()
@@ -239,7 +201,7 @@ class StructuredModel:
                 layers = [[zb(s, nb, r) if i % 2 == 0 else zb(s, nb, n, r) for r in rows] for i in range(6)]
                 hs = head_size(sp, net)
                 cache = 2 * n if net != "vnet" else 0  # L_ii and sigmoid rows (see kernels.py)
-                nets[net] = _NetBuffers(
+                nets[net] = NetBuffers(
                     *layers, z(s, b, hs + cache), z(s, b, n, hs), z(s, b, hs), z(s, b, n, hs)
                 )
             self._ws[(n_states, slot)] = Workspace(
@@ -267,7 +229,7 @@ class StructuredModel:
         0 .. slots - 1 (e.g. before a graph capture, which must not allocate)."""
         for slot in range(slots):
             self.workspace(n_states, slot)
-        if self._row_path(n_states):
+        if self._row_path(n_states) or self._row_control(n_states):
             self._row_workspace(n_states)
 
     def check_state(self, name: str, arr: Any, n_states: int | None = None) -> int:
@@ -342,9 +304,17 @@ class StructuredModel:
         return n_states <= self.fuse_dynamics_max_states and sp.depth == 2 and sp.shared_trunk
 
     def _row_path(self, n_states: int) -> bool:
-        """Whether a Lagrangian evaluation runs on the single-state kernels (row_path_max_states)."""
-        small = n_states <= self.row_path_max_states and self.spec.width % NK.LANES == 0
-        return self.kind == "lagrangian" and small and self._fused(n_states)
+        """Whether a Lagrangian forward / inverse runs on the single-state kernels (row_path_max_states)."""
+        small = n_states <= self.row_path_max_states
+        return self.kind == "lagrangian" and small and self._row_shape()
+
+    def _row_shape(self) -> bool:
+        """Whether the networks fit the single-state kernels (depth 2, width a multiple of LANES)."""
+        return self.spec.depth == 2 and self.spec.width % NK.LANES == 0
+
+    def _row_control(self, n_states: int) -> bool:
+        """Whether ``control`` runs on the single-state kernels (row_control_max_states)."""
+        return n_states <= self.row_control_max_states and self._row_shape()
 
     def _row_workspace(self, n_states: int) -> RowWorkspace:
         key = (n_states, "row")
@@ -357,12 +327,18 @@ class StructuredModel:
             def zb(*shape: int) -> wp.array:
                 return wp.zeros(shape, dtype=self._vec, device=self.device)
 
-            g, hs = sp.width // NK.LANES, head_size(sp, "trunk")
+            g = sp.width // NK.LANES
             scratch = [z(s, b, sp.n_in), z(s, b, n, sp.n_in), zb(s, b, g), zb(s, b, n, g), zb(s, b, g)]
-            views = [self._lane_view(self.params[f"trunk_w{t}"]) for t in ("1", "h")]
+            views, heads = {}, {}
+            for net in net_names(sp):
+                w1, wh = (self._lane_view(self.params[f"{net}_{t}"]) for t in ("w1", "wh"))
+                views[net] = (w1, wh)
+                hs, cache = head_size(sp, net), (2 * n if net != "vnet" else 0)
+                heads[net] = (z(s, b, hs + cache), z(s, b, n, hs))
+            outs = [z(s, b, n) for _ in range(5)] + [z(s, b, n, n), z(s, b), z(s, b)]
             self._ws[key] = RowWorkspace(  # type: ignore[assignment]
-                views, [*scratch, zb(s, b, n, g)], z(s, b, hs + 2 * n), z(s, b, n, hs),
-                z(s, b, n, n), z(s, b, n, n), z(s, b, K.VEC_WS_ROWS, n), [z(s, b, n) for _ in range(3)],
+                views, [*scratch, zb(s, b, n, g)], heads, z(s, b, n, n), z(s, b, n, n),
+                z(s, b, K.VEC_WS_ROWS, n), z(s, b, n), outs,
             )  # fmt: skip
         return self._ws[key]  # type: ignore[return-value]
 
@@ -373,12 +349,24 @@ class StructuredModel:
         shape = (s, rows, cols // NK.LANES)
         return wp.array(ptr=w.ptr, dtype=self._vec, shape=shape, strides=strides, device=self.device)
 
-    def _row_network_args(self, q: wp.array, rw: RowWorkspace) -> list[Any]:
-        """The leading arguments of the row_lag_* kernels."""
-        p = self.params
-        weights = [p["trunk_w0"], p["trunk_b0"], rw.views[0], p["trunk_b1"], rw.views[1], p["trunk_bh"]]
-        args = [q, self._sincos, self._ones, self._hyper, self.n_dof, self._act, *weights, *rw.scratch]
-        return [*args, rw.head, rw.jhead, self.spec.n_chol]
+    def _row_control_launch(
+        self, q: wp.array, qd: wp.array, qdd: wp.array, tau: wp.array, outs: Sequence[wp.array]
+    ) -> None:
+        """Launch row_control_kernel for B = q.shape[1] states (outputs as in ``control``)."""
+        b = q.shape[1]
+        rw, p, nets = self._row_workspace(b), self.params, net_names(self.spec)
+
+        def weights(net: str) -> list[wp.array]:
+            w1, wh = rw.views[net]
+            return [p[f"{net}_w0"], p[f"{net}_b0"], w1, p[f"{net}_b1"], wh, p[f"{net}_bh"]]
+
+        lnet, vnet = nets[0], nets[-1]
+        v_row = self.spec.n_chol if self.spec.shared_trunk else 0
+        kind = int(self.kind == "hamiltonian")
+        args = [kind, len(nets) - 1, self._sincos, self._ones, self._hyper, self._act]
+        args += [*weights(lnet), *weights(vnet), v_row, q, qd, qdd, tau, *rw.scratch]
+        args += [*rw.heads[lnet], *rw.heads[vnet], rw.ld, rw.ch, rw.vec, *outs]
+        self._launch("row_control_kernel", (self.n_seeds, b), args)
 
     def _tmp(self, ws: Workspace) -> list[wp.array]:
         """Three [S, B, n] scratch outputs of the workspace (the unused parts of the inverse)."""
@@ -532,9 +520,8 @@ class StructuredModel:
         tau_out = self._out(tau_out, self.n_seeds, b, self.n_dof)
         s = self.n_seeds
         if self._row_path(b):
-            rw = self._row_workspace(b)
-            args = [*self._row_network_args(q, rw), v, a, rw.ld, rw.vec, *rw.tmp, tau_out]
-            self._launch("row_lag_decomposition_kernel", (s, b), args)
+            outs = self._row_workspace(b).outs
+            self._row_control_launch(q, v, a, self._row_workspace(b).zeros, [*outs[:4], tau_out, *outs[5:]])
             return tau_out
         if self.kind == "lagrangian" and self._fused(b):
             ws = self.workspace(b)
@@ -576,8 +563,7 @@ class StructuredModel:
         if self._row_path(b) and not keep:
             wp.copy(dx_out, v)  # one state per thread (no lane-block buffers for an adjoint)
             rw = self._row_workspace(b)
-            args = [*self._row_network_args(x, rw), v, tau, rw.ld, rw.ch, rw.vec, dv_out]
-            self._launch("row_lag_forward_kernel", (s, b), args)
+            self._row_control_launch(x, v, rw.zeros, tau, [dv_out, *rw.outs[1:]])
             return
         if self.kind == "lagrangian" and self.spec.depth == 2 and self.spec.shared_trunk:
             wp.copy(dx_out, v)  # network and dynamics (on lane vectors) in one launch per block
@@ -603,6 +589,33 @@ class StructuredModel:
         dv = self._out(None, self.n_seeds, b, self.n_dof)
         self.deriv(x, v, tau, dx, dv, keep=False)
         return dv if self.kind == "lagrangian" else (dx, dv)
+
+    def control(
+        self, q: wp.array, qd: wp.array, qdd: wp.array, tau: wp.array, outs: Sequence[wp.array]
+    ) -> None:
+        """Every controller quantity from one network pass per state, in (q, qd) coordinates for both
+        kinds (the Hamiltonian's H is the inverse of its predicted H^-1).
+
+        Inputs [S, B, n]: q, qd, qdd (for the inverse model), tau (for the forward model). ``outs``:
+        qdd = H^-1 (tau - c - g), H qdd, c, g, tau = H qdd + c + g (each [S, B, n]), H [S, B, n, n],
+        T = 1/2 qd^T H qd and V [S, B] (J). One launch per state on the single-state kernels
+        (B <= row_control_max_states, depth 2, width a multiple of 16), else the network pass in
+        lane blocks and one per-state launch."""
+        b = self.check_state("q", q)
+        for name, arr in (("qd", qd), ("qdd", qdd), ("tau", tau)):
+            self.check_state(name, arr, b)
+        s, n = self.n_seeds, self.n_dof
+        if len(outs) != 8:
+            raise KernelShapeError(f"control needs 8 outputs, got {len(outs)}")
+        for i, out in enumerate(outs):
+            check_array(f"outs[{i}]", out, ((s, b, n), (s, b, n, n), (s, b))[(i > 4) + (i > 5)], self.scalar)
+        if self._row_control(b):
+            self._row_control_launch(q, qd, qdd, tau, outs)
+            return
+        ws = self.eval_network(q, keep=False)
+        lz, ljz, vz, vjz, v_row = self._heads(ws)
+        args = [int(self.kind == "hamiltonian"), lz, ljz, vz, vjz, v_row, self._hyper, qd, qdd, tau]
+        self._launch("control_kernel", (s, b), [*args, ws.ld, ws.ch, ws.vec, *outs])
 
     # ------------------------------------------------------------------ adjoints
     def deriv_vjp(

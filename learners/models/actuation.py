@@ -21,7 +21,8 @@ dissipates power (``-f . qd <= 0``); it is not part of the energy.
   ``penalty * mean_b ||G(q_b) - I||_F^2`` per seed, for the training loss to add.
 
 Friction (:class:`FrictionConfig`, :class:`StackedFriction`), per joint, parameters ``[S, n]``,
-non-negative through ``softplus`` of raw parameters, ``s(qd) = tanh(qd / v_eps)`` a smooth sign::
+non-negative through ``softplus`` of raw parameters, ``s(qd)`` the smooth sign :func:`smooth_sign`
+(shape ``"tanh"``: ``tanh(qd / v_eps)``, or ``"tanh3"``: ``tanh(qd / v_eps)^3``, width ``v_eps``)::
 
       f(qd) = (F_c + dF exp(-(qd / v_s)^2)) s(qd) + D qd
 
@@ -29,6 +30,16 @@ with viscous ``D`` (N m s/rad), Coulomb ``F_c`` (N m), stiction excess ``dF = F_
 static friction ``F_s = F_c + dF >= F_c`` by construction) and Stribeck velocity ``v_s`` (rad/s).
 ``stribeck=True`` switches on Coulomb and stiction together (the Stribeck curve); each term can be
 switched separately. (Units are N and m/s for prismatic joints.)
+
+Torque scale (``tau_scale`` s, N m per model force unit; 1 by default): the inner model and the
+friction coefficients work in units of s N m, so that a structured model's ``H = L L^T + eps I`` is
+O(1) for the small inertias of the Quanser systems (~1e-4 kg m^2, below a typical eps). Every force
+the wrapper returns is in N m: ``u = s G^-1 (tau_rb' + f'(qd))``, ``H = s H'``, ``c = s c'``,
+``g = s g'``, ``(T, V) = s (T', V')``, and in (q, p) coordinates ``p = s p'``. The scale is not
+learned; ``tau_scale=AUTO_TAU_SCALE`` (0) takes it from the training data in :meth:`Actuated.fit_scales`
+(``std(tau_0) / std(qdd_0)``, joint 0's effective inertia) and keeps it in the state dict. (The loss is
+normalised per joint by the data's variance, so the unit only matters to the parametrisation: it is
+a property of the model, which every consumer of the trained model needs, not of the trainer.)
 
 Hamiltonian inner models (``coords == "p"``) are supported in both coordinates: friction is
 evaluated at ``qd = velocity(q, p)`` in ``rhs_native_t`` / ``inverse_native_t`` / ``rhs_t`` (so the
@@ -43,17 +54,36 @@ import math
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, fields
 
+import numpy as np
 import torch
 
 from learners.errors import ConfigError
 from learners.models.base import StackedModel
+from learners.models.views import ActuatedDynamics
 from learners.nets import FeatureTransform, StackedMLP, small_solve
 
 ACTUATORS = ("whitebox", "blackbox")
 FRICTION_TERMS = ("viscous", "coulomb", "stiction", "stribeck")
+SMOOTH_SIGNS = ("tanh", "tanh3")  # shapes of the smooth sign(qd) of the Coulomb / stiction terms
+AUTO_TAU_SCALE = 0.0  # tau_scale value meaning "from the training data" (Actuated.fit_scales)
 ACTUATOR_SEED_OFFSET = 1_000_003  # G(q) net of seed s is drawn from Generator(s + offset)
 STRIBECK_VELOCITY_MIN = 1e-4  # rad/s: floor of the learned Stribeck velocity
 UNSUPPORTED_INNER = ("ffnn", "sysid")
+
+
+def smooth_sign(qd, v_eps: float, shape: str = "tanh"):
+    """A smooth, odd ``sign(qd)`` for Coulomb-type friction: numpy array or torch tensor in, same out.
+
+    ``shape="tanh"``: ``tanh(qd / v_eps)`` (slope ``1 / v_eps`` at rest); ``"tanh3"``:
+    ``tanh(qd / v_eps)^3``, zero slope at rest, so a linearisation at rest (an LQR design) does not read
+    the Coulomb force as a huge viscous damping ``F_c / v_eps``. ``v_eps`` (rad/s or m/s, > 0) sets the
+    width; both are finite with finite derivatives everywhere (never ``tanh(qd / 0)``)."""
+    if shape not in SMOOTH_SIGNS:
+        raise ConfigError(f"unknown smooth sign {shape!r}; known: {', '.join(SMOOTH_SIGNS)}")
+    if not v_eps > 0:
+        raise ConfigError(f"the smooth sign's width v_eps must be > 0, got {v_eps}")
+    t = torch.tanh(qd / v_eps) if isinstance(qd, torch.Tensor) else np.tanh(np.asarray(qd) / v_eps)
+    return t if shape == "tanh" else t * t * t
 
 
 def inv_softplus(x: float) -> float:
@@ -71,7 +101,8 @@ class FrictionConfig:
     coulomb: bool = True
     stiction: bool = False
     stribeck: bool = False  # Coulomb + stiction (Stribeck curve); viscous per its own flag
-    v_eps: float = 0.01  # rad/s: smoothing velocity of sign(qd) ~ tanh(qd / v_eps)
+    v_eps: float = 0.01  # rad/s: width of the smooth sign(qd) (smooth_sign)
+    sign: str = "tanh"  # shape of the smooth sign: "tanh" or "tanh3" (zero slope at rest)
     stribeck_velocity: float = 0.1  # rad/s: initial v_s of exp(-(qd / v_s)^2)
     learn_stribeck_velocity: bool = True
     init_viscous: float = 0.01  # N m s/rad
@@ -84,6 +115,8 @@ class FrictionConfig:
             if not (v > 0 and math.isfinite(v)):
                 raise ConfigError(f"friction {k} must be a positive number, got {getattr(self, k)!r}")
             setattr(self, k, v)
+        if self.sign not in SMOOTH_SIGNS:
+            raise ConfigError(f"friction sign must be one of {', '.join(SMOOTH_SIGNS)}, got {self.sign!r}")
 
     @property
     def use_viscous(self) -> bool:
@@ -169,25 +202,37 @@ class StackedFriction(torch.nn.Module):
             raise ValueError(f"friction expects qd [S={self.S}, ..., n={self.n_dof}], got {tuple(qd.shape)}")
         shape = (self.S,) + (1,) * (qd.dim() - 2) + (self.n_dof,)
         co = {k: v.reshape(shape) for k, v in self.coefficients().items()}
-        f = torch.zeros_like(qd)
-        amp = None
-        if "coulomb" in co:
-            amp = co["coulomb"].expand_as(qd)
-        if "stiction" in co:
-            st = co["stiction"] * torch.exp(-((qd / co["stribeck_velocity"]) ** 2))
-            amp = st if amp is None else amp + st
-        if amp is not None:
-            f = f + amp * torch.tanh(qd / self.cfg.v_eps)
-        if "viscous" in co:
-            f = f + co["viscous"] * qd
-        return f
+        return friction_force(qd, co, self.cfg.v_eps, self.cfg.sign)
+
+
+def friction_force(qd, coefficients: dict, v_eps: float, sign: str = "tanh"):
+    """The friction law ``f(qd) = (F_c + dF exp(-(qd / v_s)^2)) s(qd) + D qd`` (module docstring) for a
+    numpy array or a torch tensor ``qd``; ``coefficients`` (``viscous``, ``coulomb``, ``stiction``,
+    ``stribeck_velocity``, of :meth:`StackedFriction.coefficients`; absent terms are off) broadcast
+    against qd; ``s`` is :func:`smooth_sign` of width ``v_eps`` and shape ``sign``."""
+    tensor = isinstance(qd, torch.Tensor)
+    f = None
+    amp = coefficients.get("coulomb")
+    if "stiction" in coefficients:
+        exp = torch.exp if tensor else np.exp
+        st = coefficients["stiction"] * exp(-((qd / coefficients["stribeck_velocity"]) ** 2))
+        amp = st if amp is None else amp + st
+    if amp is not None:
+        f = amp * smooth_sign(qd, v_eps, sign)
+    if "viscous" in coefficients:
+        f = coefficients["viscous"] * qd if f is None else f + coefficients["viscous"] * qd
+    if f is None:
+        return torch.zeros_like(qd) if tensor else np.zeros_like(qd)
+    return f
 
 
 class Actuated(StackedModel):
-    """``inner`` (any physics :class:`StackedModel`) with friction and a white- or black-box actuator.
+    """``inner`` (any physics :class:`StackedModel`) with friction, a white- or black-box actuator and
+    a torque scale.
 
     Torch API as every StackedModel, with ``tau`` arguments / results being the motor command ``u``
-    (module docstring). Energy, mass matrix, Coriolis and gravity are the inner model's.
+    (module docstring). Energy, mass matrix, Coriolis and gravity are the inner model's, in N m
+    (times the torque scale).
     """
 
     def __init__(
@@ -200,6 +245,7 @@ class Actuated(StackedModel):
         actuator_activation: str = "tanh",
         actuator_penalty: float = 1e-2,
         continuous: Sequence[bool] | None = None,
+        tau_scale: float = 1.0,
     ):
         if not isinstance(inner, StackedModel):
             raise ConfigError(f"Actuated wraps a StackedModel, not {type(inner).__name__}")
@@ -214,6 +260,8 @@ class Actuated(StackedModel):
             raise ConfigError(f"unknown actuator {actuator!r}; known: {', '.join(ACTUATORS)}")
         if not actuator_penalty >= 0:
             raise ConfigError(f"actuator_penalty must be >= 0, got {actuator_penalty}")
+        if not (math.isfinite(tau_scale) and tau_scale >= 0):
+            raise ConfigError(f"tau_scale must be > 0 (or {AUTO_TAU_SCALE}: from the data), got {tau_scale}")
         super().__init__(inner.n_dof, inner.seeds, inner.dtype)
         self.inner = inner
         self.name = inner.name
@@ -221,6 +269,12 @@ class Actuated(StackedModel):
         self.has_energy = inner.has_energy
         self.actuator = actuator
         self.actuator_penalty = float(actuator_penalty)
+        self.auto_tau_scale = tau_scale == AUTO_TAU_SCALE
+        if tau_scale != 1.0:  # a buffer (in the state dict: a fitted scale travels with the weights)
+            initial = 1.0 if self.auto_tau_scale else tau_scale
+            self.register_buffer("tau_scale", torch.tensor(initial, dtype=self.dtype))
+        else:
+            self.tau_scale = None
         fr = friction if friction is not None and friction.enabled else None
         self.friction = None if fr is None else StackedFriction(fr, self.n_dof, self.S, self.dtype)
         self.g_net = None
@@ -249,13 +303,28 @@ class Actuated(StackedModel):
             actuator_depth=actuator_depth,
             actuator_activation=actuator_activation,
             actuator_penalty=self.actuator_penalty,
+            tau_scale=float(tau_scale),
         )
+
+    # ---- units -------------------------------------------------------------------------------
+    def scale(self) -> torch.Tensor | float:
+        """The torque scale s (N m per model force unit; a 0-dim buffer, or 1.0 without one)."""
+        return 1.0 if self.tau_scale is None else self.tau_scale
+
+    def _native_in(self, v: torch.Tensor) -> torch.Tensor:
+        """Native velocity for the inner model: p / s (Hamiltonian), qd unchanged (Lagrangian)."""
+        return v / self.scale() if self.coords == "p" else v
+
+    def _native_out(self, dv: torch.Tensor) -> torch.Tensor:
+        """Native velocity (or its rate) of the inner model in SI: s p', s pdot' or qd, qdd."""
+        return dv * self.scale() if self.coords == "p" else dv
 
     # ---- actuator and friction ---------------------------------------------------------------
     def friction_t(self, qd: torch.Tensor) -> torch.Tensor:
-        """Friction torque the motor overcomes, ``f(qd) [S, ..., n]`` (sign of qd; zero without)."""
+        """Friction torque the motor overcomes, ``f(qd) = s f'(qd) [S, ..., n]`` in N m (sign of qd;
+        zero without)."""
         qd = self._t(qd)
-        return torch.zeros_like(qd) if self.friction is None else self.friction(qd)
+        return torch.zeros_like(qd) if self.friction is None else self.scale() * self.friction(qd)
 
     def actuator_matrix_t(self, q: torch.Tensor) -> torch.Tensor:
         """``G(q) [S, ..., n, n]`` (the identity for the white-box actuator)."""
@@ -271,16 +340,18 @@ class Actuated(StackedModel):
         return eye + delta
 
     def generalized_force_t(self, q, qd, u) -> torch.Tensor:
-        """``tau_rb = G(q) u - f(qd)``: the force the inner model sees for motor command ``u``."""
+        """``tau_rb' = G(q) u / s - f'(qd)``: the force the inner model sees (its units) for the motor
+        command ``u`` (N m)."""
         q, qd, u = self._t(q), self._t(qd), self._t(u)
         if self.g_net is not None:
             u = (self.actuator_matrix_t(q) @ u.unsqueeze(-1)).squeeze(-1)
-        return u - self.friction_t(qd)
+        return (u - self.friction_t(qd)) / self.scale()
 
     def command_t(self, q, qd, tau_rb) -> torch.Tensor:
-        """``u = G(q)^-1 (tau_rb + f(qd))``: the motor command producing the force ``tau_rb``."""
+        """``u = s G(q)^-1 (tau_rb' + f'(qd))``: the motor command (N m) producing the inner model's
+        force ``tau_rb'`` (its units)."""
         q, qd, tau_rb = self._t(q), self._t(qd), self._t(tau_rb)
-        rhs = tau_rb + self.friction_t(qd)
+        rhs = tau_rb * self.scale() + self.friction_t(qd)
         return rhs if self.g_net is None else small_solve(self.actuator_matrix_t(q), rhs)
 
     def regularizer(self, q: torch.Tensor | None = None) -> torch.Tensor:
@@ -316,16 +387,18 @@ class Actuated(StackedModel):
             qdd_hat, valid = self.inner.forward_t(q, qd, tau_rb)
         return self.command_t(q, qd, t_hat), qdd_hat, valid
 
-    # native coordinates: friction at qd = velocity(q, v)
+    # native coordinates (p = s p' for a Hamiltonian inner model): friction at qd = velocity(q, v)
     def to_native(self, q, qd):
-        return self.inner.to_native(self._t(q), self._t(qd))
+        return self._native_out(self.inner.to_native(self._t(q), self._t(qd)))
 
     def velocity(self, q, v):
-        return self.inner.velocity(q, v)
+        return self.inner.velocity(q, self._native_in(v))
 
     def rhs_t(self, q, v, tau):
-        qd = self.inner.velocity(q, v)
-        return self.inner.rhs_t(q, v, self.generalized_force_t(q, qd, tau))
+        vi = self._native_in(v)
+        qd = self.inner.velocity(q, vi)
+        dx, dv, valid = self.inner.rhs_t(q, vi, self.generalized_force_t(q, qd, tau))
+        return dx, self._native_out(dv), valid
 
     def _need_native(self, what: str):
         if self.coords != "p" or not hasattr(self.inner, what):
@@ -334,45 +407,62 @@ class Actuated(StackedModel):
     def rhs_native_t(self, q, p, tau):
         """``(qd, pdot)`` of Hamilton's equations under the motor command ``tau``."""
         self._need_native("rhs_native_t")
-        q, p = self._t(q), self._t(p)
+        q, p = self._t(q), self._t(p) / self.scale()
         qd = self.inner.velocity(q, p)
-        return self.inner.rhs_native_t(q, p, self.generalized_force_t(q, qd, tau))
+        qd_hat, pdot = self.inner.rhs_native_t(q, p, self.generalized_force_t(q, qd, tau))
+        return qd_hat, pdot * self.scale()
 
     def inverse_native_t(self, q, p, pdot):
         self._need_native("inverse_native_t")
-        q, p = self._t(q), self._t(p)
-        return self.command_t(q, self.inner.velocity(q, p), self.inner.inverse_native_t(q, p, pdot))
+        s = self.scale()
+        q, p = self._t(q), self._t(p) / s
+        tau_rb = self.inner.inverse_native_t(q, p, self._t(pdot) / s)
+        return self.command_t(q, self.inner.velocity(q, p), tau_rb)
 
     def hamiltonian_t(self, q, p):
-        """The inner model's Hamiltonian ``H(q, p) [S, B]`` (Hamiltonian inner models)."""
+        """The inner model's Hamiltonian ``H(q, p) [S, B]`` in J (Hamiltonian inner models)."""
         self._need_native("rhs_native_t")
-        q, p = self._t(q), self._t(p)
+        q, p = self._t(q), self._t(p) / self.scale()
         if hasattr(self.inner, "hamiltonian_t"):
-            return self.inner.hamiltonian_t(q, p)
+            return self.scale() * self.inner.hamiltonian_t(q, p)
         if hasattr(self.inner, "ref"):
             T, V = self.inner.ref.energy(q, p)
         else:
             T, V = self.inner.energy_t(q, self.inner.velocity(q, p))
-        return T + V
+        return self.scale() * (T + V)
 
-    # ---- conservative parts: the inner model's ----------------------------------------------
+    # ---- conservative parts: the inner model's, in N m -----------------------------------------
     def mass_matrix_t(self, q):
-        return self.inner.mass_matrix_t(self._t(q))
+        return self.scale() * self.inner.mass_matrix_t(self._t(q))
 
     def gravity_t(self, q):
-        return self.inner.gravity_t(self._t(q))
+        return self.scale() * self.inner.gravity_t(self._t(q))
 
     def coriolis_t(self, q, qd):
-        return self.inner.coriolis_t(self._t(q), self._t(qd))
+        return self.scale() * self.inner.coriolis_t(self._t(q), self._t(qd))
 
     def inertial_t(self, q, qdd):
-        return self.inner.inertial_t(self._t(q), self._t(qdd))
+        return self.scale() * self.inner.inertial_t(self._t(q), self._t(qdd))
 
     def energy_t(self, q, qd):
-        return self.inner.energy_t(self._t(q), self._t(qd))
+        T, V = self.inner.energy_t(self._t(q), self._t(qd))
+        return self.scale() * T, self.scale() * V
 
     def fit_scales(self, arrays) -> None:
-        self.inner.fit_scales(arrays)
+        """The inner model's scales from the data in its units; first, with ``tau_scale`` 0 (auto),
+        the torque scale ``s = std(tau_0) / std(qdd_0)`` (joint 0's effective inertia, N m s^2)."""
+        if self.auto_tau_scale and "tau" in arrays and "qdd" in arrays:
+            sd_tau, sd_qdd = float(np.std(arrays["tau"][:, 0])), float(np.std(arrays["qdd"][:, 0]))
+            s = sd_tau / sd_qdd if sd_tau > 0 and sd_qdd > 0 else 1.0
+            self.tau_scale.fill_(s)
+        s = float(self.scale())
+        scaled = {k: (np.asarray(v) / s if k in ("tau", "p", "pdot") else v) for k, v in arrays.items()}
+        self.inner.fit_scales(scaled)
+
+    def dynamics(self, seed_index: int | None = None):
+        """The numpy DynamicsModel of the inner model's own fastest path (``inner.dynamics``) with the
+        torque scale, friction and actuator added around it in float64 (:class:`ActuatedDynamics`)."""
+        return ActuatedDynamics(self, seed_index)
 
 
 WRAP_OPTIONS = (
@@ -381,6 +471,7 @@ WRAP_OPTIONS = (
     "actuator_activation",
     "actuator_penalty",
     "continuous",
+    "tau_scale",
 )
 
 
@@ -390,14 +481,15 @@ def wrap_model(
     actuator: str = "whitebox",
     **kw,
 ) -> StackedModel:
-    """``model`` with friction and/or an actuator model; ``model`` itself when neither is asked for
-    (``friction`` None or with no term on, and ``actuator="whitebox"``).
+    """``model`` with friction, an actuator model and/or a torque scale; ``model`` itself when none
+    is asked for (``friction`` None or with no term on, ``actuator="whitebox"``, ``tau_scale`` 1).
 
     ``friction``: a :class:`FrictionConfig` (or a dict of its fields); ``actuator``: ``"whitebox"``
-    (``u = tau_rb + f``) or ``"blackbox"`` (``G(q) u = tau_rb + f``); ``kw``: ``actuator_width``,
-    ``actuator_depth``, ``actuator_activation``, ``actuator_penalty`` (weight of
+    (``u = s (tau_rb' + f')``) or ``"blackbox"`` (``G(q) u = s (tau_rb' + f')``); ``kw``:
+    ``actuator_width``, ``actuator_depth``, ``actuator_activation``, ``actuator_penalty`` (weight of
     :meth:`Actuated.regularizer`), ``continuous`` (sin/cos features of G's input; default the inner
-    model's). Raises :class:`ConfigError` for unknown options and unsupported models.
+    model's), ``tau_scale`` (N m per model force unit; ``AUTO_TAU_SCALE``: from the training data).
+    Raises :class:`ConfigError` for unknown options and unsupported models.
     """
     if actuator not in ACTUATORS:
         raise ConfigError(f"unknown actuator {actuator!r}; known: {', '.join(ACTUATORS)}")
@@ -406,6 +498,7 @@ def wrap_model(
         raise ConfigError(f"unknown actuator option(s) {unknown}; known: {', '.join(WRAP_OPTIONS)}")
     if isinstance(friction, dict):
         friction = FrictionConfig.from_dict(friction)
-    if (friction is None or not friction.enabled) and actuator == "whitebox":
+    plain = (friction is None or not friction.enabled) and actuator == "whitebox"
+    if plain and float(kw.get("tau_scale", 1.0)) == 1.0:
         return model
     return Actuated(model, friction, actuator, **kw)

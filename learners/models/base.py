@@ -13,10 +13,13 @@ Components default to the paper's "f^-1 at structured points" rule, which is exa
 that is linear in qdd and quadratic in qd: ``g = f^-1(q, 0, 0)``, ``c = f^-1(q, qd, 0) - g``,
 ``H e_i = f^-1(q, 0, e_i) - g``. Structured models override them with their own closed forms.
 
-numpy views implementing :class:`sim.protocol.DynamicsModel` (float64 numpy out):
-- :class:`SeedDynamics` (``model.dynamics(seed_index)``): one seed, ``[B, n]`` in and out.
-- :class:`StackedDynamics` (``model.dynamics()``): all seeds, ``[B, n]`` or ``[S, B, n]`` in,
-  ``[S, B, n]`` out.
+numpy views implementing :class:`sim.protocol.DynamicsModel` (float64 numpy out), by ``model.dynamics``:
+one seed (``dynamics(seed_index)``, ``[B, n]`` in and out) or all (``dynamics()``, ``[B, n]`` or
+``[S, B, n]`` in, ``[S, B, n]`` out). Each model returns its own fastest path (the structured models
+their Warp control call, the FF-NN plain numpy, friction / actuator wrappers around their inner
+model's: :mod:`learners.models.views`); the default here is the torch model itself:
+- :class:`SeedDynamics`: one seed (evaluates all S seeds in one batched call and returns the one).
+- :class:`StackedDynamics`: all seeds.
 """
 
 from __future__ import annotations
@@ -96,7 +99,8 @@ class StackedModel(torch.nn.Module):
 
     # ---- numpy views -----------------------------------------------------------------------
     def dynamics(self, seed_index: int | None = None):
-        """A numpy ``DynamicsModel``: one seed (``[B,n]`` out) or, with ``None``, all (``[S,B,n]``)."""
+        """A float64 numpy ``DynamicsModel``: one seed (``[B,n]`` out) or, with ``None``, all
+        (``[S,B,n]``). Models with a faster single-state path override this (module docstring)."""
         return StackedDynamics(self) if seed_index is None else SeedDynamics(self, seed_index)
 
 

@@ -13,6 +13,9 @@ it per sample in ``valid`` (``False``) and returns NaN there rather than a silen
 Black-box Hamiltonian:  qd = H_p,  pdot = -H_q + tau. In (q, qd) coordinates (the DynamicsModel
 protocol) p is recovered from qd by Newton's method on ``H_p(q, p) = qd`` (exact in one step for a
 quadratic kinetic energy), ``qdd = H_pq qd + H_pp pdot``.
+
+``dynamics(k)`` is the float64 numpy view of seed k for the control loop
+(:mod:`learners.models.views`: the same equations on the network's numpy forward-mode derivatives).
 """
 
 from __future__ import annotations
@@ -23,6 +26,7 @@ import numpy as np
 import torch
 
 from learners.models.base import StackedModel
+from learners.models.views import BlackBoxHamiltonianDynamics, BlackBoxLagrangianDynamics
 from learners.nets import FeatureTransform, StackedMLP, seed_generators, small_eigvalsh, small_solve
 
 HESSIAN_RCOND = 1e-7  # |lambda_min| / |lambda_max| below this (or lambda_min <= 0): singular/indefinite
@@ -96,6 +100,11 @@ class BlackBoxLagrangian(_EnergyNetModel):
     name = "delan-blackbox"
     coords = "qd"
 
+    def dynamics(self, seed_index: int | None = None) -> BlackBoxLagrangianDynamics:
+        """The float64 numpy DynamicsModel of one seed (or all): the network and its input derivatives
+        in numpy (:class:`learners.models.views.BlackBoxLagrangianDynamics`: a snapshot of the weights)."""
+        return BlackBoxLagrangianDynamics(self, seed_index)
+
     def inverse_t(self, q, qd, qdd):
         q, qd, qdd = self._t(q), self._t(qd), self._t(qdd)
         _, L_q, _, L_vv, L_vq = self._derivs(q, qd, True)
@@ -149,6 +158,11 @@ class BlackBoxHamiltonian(_EnergyNetModel):
     name = "hnn-blackbox"
     coords = "p"
     newton_iterations = 3
+
+    def dynamics(self, seed_index: int | None = None) -> BlackBoxHamiltonianDynamics:
+        """The float64 numpy DynamicsModel of one seed (or all) (:class:`learners.models.views.
+        BlackBoxHamiltonianDynamics`: a snapshot of the weights)."""
+        return BlackBoxHamiltonianDynamics(self, seed_index)
 
     def hamiltonian_t(self, q, p):
         return self._derivs(self._t(q), self._t(p), False)[0]

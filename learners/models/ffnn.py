@@ -3,7 +3,8 @@
 forward net:  [z(q), qd, tau] -> qdd        inverse net:  [z(q), qd, qdd] -> tau
 The two nets share nothing, so forward and inverse need not be consistent (the paper's point).
 Components use "f^-1 at structured points" (see :mod:`learners.models.base`); ``energy`` raises
-:class:`learners.errors.EnergyNotAvailableError`.
+:class:`learners.errors.EnergyNotAvailableError`. ``dynamics(k)`` is the numpy view of seed k
+(:class:`learners.models.views.FeedForwardDynamics`).
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ import torch
 
 from learners.errors import EnergyNotAvailableError
 from learners.models.base import StackedModel
+from learners.models.views import FeedForwardDynamics
 from learners.nets import FeatureTransform, StackedMLP, seed_generators
 
 
@@ -63,6 +65,11 @@ class FeedForward(StackedModel):
         q, qd, qdd = self._t(q), self._t(qd), self._t(qdd)
         z, _ = self.features.transform(q)
         return self.inverse_net(torch.cat([z, qd, qdd], -1))
+
+    def dynamics(self, seed_index: int | None = None) -> FeedForwardDynamics:
+        """The float64 numpy DynamicsModel of one seed (or all): the two networks in plain numpy
+        (:class:`learners.models.views.FeedForwardDynamics`: a snapshot of the weights)."""
+        return FeedForwardDynamics(self, seed_index)
 
     def energy_t(self, q, qd):
         raise EnergyNotAvailableError(

@@ -4,11 +4,12 @@ The structured maths (Cholesky mass matrix ``H = L L^T + eps I`` with softplus s
 potential ``V(q)``, Euler-Lagrange / Hamilton equations) lives in
 :class:`learners.reference.StructuredLagrangianRef` / :class:`~learners.reference.StructuredHamiltonianRef`
 (stacked weights ``[S, ...]``, states ``[S, B, n]``); these classes adapt them to
-:class:`learners.models.base.StackedModel`. When :mod:`learners.warp_bridge` is importable and
-``use_warp=True`` its Warp launches (hand-written adjoints) are used for the training hot path
-(inverse / forward / Hamilton's equations), else the torch reference. On the 2-core CPU of this
-project the Warp path agrees to 1e-15 (float64) but is slower than the reference, so it is off by
-default.
+:class:`learners.models.base.StackedModel`. Rollouts (evaluation and the multi-step loss) always run
+in the Warp kernels through :mod:`learners.warp_bridge` (Warp is a hard dependency: a failed import
+is an error, never a slower path). With ``use_warp=True`` the one-step training hot path
+(inverse / forward / Hamilton's equations) uses the Warp launches too, else the torch reference;
+both agree to 1e-15 in float64. ``dynamics(k)`` is the controller's float64 numpy view of seed k on
+the Warp control call (:class:`learners.models.views.WarpDynamics`).
 
 The structured Hamiltonian's state is (q, p); in (q, qd) coordinates ``p = H qd`` and
 ``qdd = d/dt (H^-1 p) = (dH^-1/dq . qd) p + H^-1 pdot`` (a directional derivative along qd).
@@ -20,7 +21,9 @@ from collections.abc import Sequence
 
 import torch
 
+from learners import warp_bridge
 from learners.models.base import StackedModel
+from learners.models.views import WarpDynamics
 from learners.reference import MLPSpec, StructuredHamiltonianRef, StructuredLagrangianRef, _directional
 
 
@@ -69,23 +72,11 @@ class _StructuredWrapper(StackedModel):
         )
 
 
-def _bridge():
-    """:mod:`learners.warp_bridge`, or None where it (or Warp) is unavailable."""
-    try:
-        from learners import warp_bridge
-    except ImportError:  # pragma: no cover - depends on the environment
-        return None
-    return warp_bridge
-
-
 def _rollout_with_grad(self, q0, v0, tau, dt: float, substeps: int):
     """Differentiable RK4 rollout through the Warp kernels and their hand-written adjoints:
     ``(x, v, valid)`` like :func:`learners.losses.rk4_rollout` (gradients w.r.t. the weights and
-    the inputs), or None without the bridge. ``valid`` turns False from the first non-finite state."""
-    wb = _bridge()
-    if wb is None:
-        return None
-    x, v = wb.warp_rollout(self.ref, self._t(q0), self._t(v0), self._t(tau), dt, substeps)
+    the inputs). ``valid`` turns False from the first non-finite state."""
+    x, v = warp_bridge.warp_rollout(self.ref, self._t(q0), self._t(v0), self._t(tau), dt, substeps)
     ok = torch.isfinite(x).all(-1) & torch.isfinite(v).all(-1)
     ok = torch.cummin(ok.to(torch.int8), dim=2).values.bool()
     return x, v, ok
@@ -93,16 +84,20 @@ def _rollout_with_grad(self, q0, v0, tau, dt: float, substeps: int):
 
 def _fast_rollout(self, q0, v0, tau, dt: float, substeps: int):
     """:func:`_rollout_with_grad` for evaluation: states past the first non-finite one are NaN."""
-    out = _rollout_with_grad(self, q0, v0, tau, dt, substeps)
-    if out is None:
-        return None
-    x, v, ok = out
+    x, v, ok = _rollout_with_grad(self, q0, v0, tau, dt, substeps)
     nan = torch.full_like(x, float("nan"))
     return torch.where(ok[..., None], x, nan), torch.where(ok[..., None], v, nan), ok
 
 
+def _dynamics(self, seed_index: int | None = None) -> WarpDynamics:
+    """The float64 numpy DynamicsModel of one seed (or all) on the Warp control call
+    (:class:`learners.models.views.WarpDynamics`: a snapshot of the weights)."""
+    return WarpDynamics(self, seed_index)
+
+
 _StructuredWrapper.fast_rollout = _fast_rollout
 _StructuredWrapper.rollout_with_grad = _rollout_with_grad
+_StructuredWrapper.dynamics = _dynamics
 
 
 class StructuredLagrangian(_StructuredWrapper):
@@ -113,14 +108,13 @@ class StructuredLagrangian(_StructuredWrapper):
     ref_cls = StructuredLagrangianRef
 
     def inverse_t(self, q, qd, qdd):
-        wb = _bridge() if self.use_warp else None
-        if wb is not None:
-            return wb.warp_inverse(self.ref, self._t(q), self._t(qd), self._t(qdd))
+        if self.use_warp:
+            return warp_bridge.warp_inverse(self.ref, self._t(q), self._t(qd), self._t(qdd))
         return self.ref.inverse(self._t(q), self._t(qd), self._t(qdd))
 
     def inverse_forward_t(self, q, qd, qdd, tau):
         """(tau_hat = f^-1(q, qd, qdd), qdd_hat = f(q, qd, tau), valid) from one decomposition."""
-        if self.use_warp and _bridge() is not None:
+        if self.use_warp:
             qdd_hat, valid = self.forward_t(q, qd, tau)
             return self.inverse_t(q, qd, qdd), qdd_hat, valid
         q, qd, qdd, tau = self._t(q), self._t(qd), self._t(qdd), self._t(tau)
@@ -134,9 +128,8 @@ class StructuredLagrangian(_StructuredWrapper):
         return self.ref.decomposition(self._t(q), self._t(qd), self._t(qdd))
 
     def forward_t(self, q, qd, tau):
-        wb = _bridge() if self.use_warp else None
-        if wb is not None:
-            qdd = wb.warp_forward(self.ref, self._t(q), self._t(qd), self._t(tau))
+        if self.use_warp:
+            qdd = warp_bridge.warp_forward(self.ref, self._t(q), self._t(qd), self._t(tau))
         else:
             qdd = self.ref.forward(self._t(q), self._t(qd), self._t(tau))
         return qdd, torch.isfinite(qdd).all(-1)
@@ -166,15 +159,13 @@ class StructuredHamiltonian(_StructuredWrapper):
 
     def rhs_native_t(self, q, p, tau):
         """``(qd, pdot)`` from Hamilton's equations."""
-        wb = _bridge() if self.use_warp else None
-        if wb is not None:
-            return wb.warp_forward(self.ref, self._t(q), self._t(p), self._t(tau))
+        if self.use_warp:
+            return warp_bridge.warp_forward(self.ref, self._t(q), self._t(p), self._t(tau))
         return self.ref.forward(self._t(q), self._t(p), self._t(tau))
 
     def inverse_native_t(self, q, p, pdot):
-        wb = _bridge() if self.use_warp else None
-        if wb is not None:
-            return wb.warp_inverse(self.ref, self._t(q), self._t(p), self._t(pdot))
+        if self.use_warp:
+            return warp_bridge.warp_inverse(self.ref, self._t(q), self._t(p), self._t(pdot))
         return self.ref.inverse(self._t(q), self._t(p), self._t(pdot))
 
     def to_native(self, q, qd):

@@ -1,0 +1,647 @@
+"""Fast float64 numpy ``DynamicsModel`` views of learned models for the 2 ms control loop.
+
+``model.dynamics(k)`` (one seed, ``[B, n]`` in and out) and ``model.dynamics()`` (all seeds,
+``[B, n]`` or ``[S, B, n]`` in, ``[S, B, n]`` out) return the model's own fastest path; each view is a
+*snapshot* of the weights at the call (float64 copies): call ``dynamics`` again after more training.
+
+- :class:`WarpDynamics` (``delan-structured``, ``hnn-structured``): one captured Warp call per
+  evaluation (:meth:`warp_kernels.structured.StructuredModel.recorded_control`) gives, from one
+  network pass per state, the forward model, the inverse model with its parts (H qdd, c, g), H, T
+  and V in (q, qd) coordinates. Around it, in float64 numpy: states sharing (q, qd) share one
+  evaluation (the inverse is affine in qdd: ``tau = H qdd + c + g``), and the q-only quantities of the
+  last evaluation (H, g, V) answer ``energy`` / ``mass_matrix`` / ``gravity`` at the same q without a
+  second call -- a controller tick (the energy swing-up: inverse at three accelerations, then the
+  energy) costs one call. More than ``MAX_CAPTURED_STATES`` states run the batched kernels directly.
+- :class:`FeedForwardDynamics` (``ffnn``): the two networks of one seed in plain numpy (torch costs
+  100s of us per call at B = 1); components by "f^-1 at structured points"; no energy.
+- :class:`BlackBoxLagrangianDynamics`, :class:`BlackBoxHamiltonianDynamics` (``delan-blackbox``,
+  ``hnn-blackbox``): the energy network of one seed in numpy with its input derivatives in forward mode
+  (:meth:`NumpyMLP.derivatives`), then the same equations as the torch models (torch costs
+  milliseconds per controller step there: Hessian rows and, for the HNN, Newton's method for p).
+- :class:`ActuatedDynamics` (friction / actuator / torque scale around any of them,
+  :mod:`learners.models.actuation`): the inner model's view plus the torque scale, the friction law
+  (:func:`learners.models.actuation.friction_force`) and the black-box actuator's G(q) in float64.
+
+:class:`NumpyMLP` evaluates one seed of a :class:`learners.nets.StackedMLP` (its fixed input/output
+scales included) in numpy.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from learners.errors import EnergyNotAvailableError, SingularHessianError
+
+MAX_CAPTURED_STATES = 16  # states per evaluation up to which WarpDynamics replays a captured call
+
+
+def _f64(x: Any) -> np.ndarray:
+    return np.asarray(x, dtype=np.float64)
+
+
+# ---------------------------------------------------------------------------------------------- numpy nets
+
+
+def _act(name: str, a: np.ndarray, order: int = 0):
+    """``sigma(a)`` (order 0) or ``(sigma, sigma', sigma'')`` of :func:`learners.nets.activation_derivs`."""
+    if name == "tanh":
+        y = np.tanh(a)
+        d1 = 1.0 - y * y
+        d2 = -2.0 * y * d1
+    elif name == "softplus":
+        y = np.logaddexp(a, 0.0)
+        d1 = 0.5 * (1.0 + np.tanh(0.5 * a))
+        d2 = d1 * (1.0 - d1)
+    else:  # sigmoid
+        y = 0.5 * (1.0 + np.tanh(0.5 * a))
+        d1 = y * (1.0 - y)
+        d2 = d1 * (1.0 - 2.0 * y)
+    return y if order == 0 else (y, d1, d2)
+
+
+class NumpyMLP:
+    """Seed ``seed`` of a :class:`learners.nets.StackedMLP` in float64 numpy: ``x [B, d_in] -> [B, d_out]``
+    (``y = net(x / in_scale) * out_scale``, as the torch module)."""
+
+    def __init__(self, net: Any, seed: int):
+        last = len(net.weights) - 1
+        in_scale, out_scale = (x.detach().double().numpy() for x in (net.in_scale, net.out_scale))
+        self.activation = net.activation
+        self.layers = []
+        for k, (w, b) in enumerate(zip(net.weights, net.biases, strict=True)):
+            w, b = w[seed].detach().double().numpy().copy(), b[seed].detach().double().numpy().copy()
+            if k == 0:
+                w = w / in_scale[:, None]
+            if k == last:
+                w, b = w * out_scale[None, :], b * out_scale
+            self.layers.append((w, b, k < last))
+
+    def __call__(self, x: np.ndarray) -> np.ndarray:
+        with np.errstate(invalid="ignore"):  # NaN states (e.g. an unconverged p) give NaN, as in torch
+            return self._forward(x)
+
+    def _forward(self, x: np.ndarray) -> np.ndarray:
+        h = x
+        for w, b, hidden in self.layers:
+            h = h @ w + b
+            if hidden:
+                h = _act(self.activation, h)
+        return h
+
+    def derivatives(self, x: np.ndarray, rows: Sequence[int]):
+        """``(y [B, o], J [B, o, d], Hr [B, o, r, d])``: values, Jacobian and the Hessian rows ``rows``
+        w.r.t. the input, forward mode (as :meth:`learners.nets.StackedMLP.derivatives`)."""
+        with np.errstate(invalid="ignore"):  # NaN states give NaN, as in torch
+            return self._derivatives(x, list(rows))
+
+    def _derivatives(self, x: np.ndarray, rows: list[int]):
+        """:meth:`derivatives` (``rows`` a list)."""
+        h, jac, hr = x, None, None
+        for w, b, hidden in self.layers:
+            a = h @ w + b
+            ja = np.broadcast_to(w.T, (x.shape[0], *w.T.shape)) if jac is None else w.T @ jac
+            ha = (
+                None if hr is None else (w.T @ hr.reshape(*hr.shape[:2], -1)).reshape(*a.shape, *hr.shape[2:])
+            )
+            if not hidden:
+                return a, ja, np.zeros((*a.shape, len(rows), x.shape[1])) if ha is None else ha
+            y, d1, d2 = _act(self.activation, a, 2)
+            hn = d2[..., None, None] * ja[..., rows][..., :, None] * ja[..., None, :]
+            hr = hn if ha is None else hn + d1[..., None, None] * ha
+            jac = d1[..., None] * ja
+            h = y
+        raise AssertionError("unreachable: the last layer returns")
+
+
+def features(q: np.ndarray, continuous: Sequence[bool], jacobian: bool = False):
+    """``z(q) [B, m]`` of :class:`learners.nets.FeatureTransform` (``cos q_i, sin q_i`` for a continuous
+    joint, ``q_i`` otherwise) and, with ``jacobian``, ``dz/dq [B, m, n]``."""
+    cols, jac = [], []
+    b, n = q.shape
+    for i, cont in enumerate(continuous):
+        e = np.zeros((b, n))
+        if cont:
+            c, s = np.cos(q[:, i]), np.sin(q[:, i])
+            cols += [c, s]
+            if jacobian:
+                e2 = e.copy()
+                e[:, i], e2[:, i] = -s, c
+                jac += [e, e2]
+        else:
+            cols.append(q[:, i])
+            if jacobian:
+                e[:, i] = 1.0
+                jac.append(e)
+    z = np.stack(cols, -1)
+    return (z, np.stack(jac, -2)) if jacobian else z
+
+
+# ---------------------------------------------------------------------------------------------- Warp
+
+
+def _same_rows(x: np.ndarray) -> bool:
+    """Whether every state of ``x [S, B, n]`` equals the first of its seed (pure Python: B is small)."""
+    return all(r == rows[0] for rows in x.tolist() for r in rows)
+
+
+@dataclass
+class _Captured:
+    """A captured control call and numpy views of its buffers ([S, B, ...])."""
+
+    call: Any
+    q: np.ndarray
+    qd: np.ndarray
+    qdd: np.ndarray
+    tau: np.ndarray
+    out: list[np.ndarray]  # qdd, H qdd, c, g, tau, H, T, V
+    zero: list[bool] = field(default_factory=lambda: [True, True])  # qdd, tau buffers hold zeros
+
+    def load(self, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray | None, tau: np.ndarray | None) -> None:
+        """Write the inputs (None: zero, written only if the buffer does not hold zeros already)."""
+        self.q[...] = q
+        self.qd[...] = qd
+        for k, (buf, x) in enumerate(((self.qdd, qdd), (self.tau, tau))):
+            if x is not None:
+                buf[...] = x
+            elif not self.zero[k]:
+                buf[...] = 0.0
+            self.zero[k] = x is None
+
+
+class WarpDynamics:
+    """Seed ``seed_index`` (or every seed: None) of a structured DeLaN / HNN as a float64 numpy
+    DynamicsModel on the Warp control call (module docstring). ``n_dof`` joints; SI units.
+
+    Beyond the protocol: :meth:`decomposition` (``H qdd, c, g``) and :meth:`terms` (every quantity
+    of one evaluation)."""
+
+    def __init__(self, model: Any, seed_index: int | None = None):
+        import warp as wp
+
+        from warp_kernels.spec import param_names
+        from warp_kernels.structured import StructuredModel
+
+        if seed_index is not None and not -model.S <= seed_index < model.S:
+            raise IndexError(f"seed index {seed_index} out of range for {model.S} seeds")
+        ref = model.ref
+        sel = slice(None) if seed_index is None else [seed_index % model.S]
+        wp.init()
+        params = {
+            k: wp.array(ref.params[k].detach()[sel].double().contiguous().numpy(), dtype=wp.float64)
+            for k in param_names(ref.spec)
+        }
+        self.kind = "hamiltonian" if model.coords == "p" else "lagrangian"
+        self.warp_model = StructuredModel(ref.spec, params, self.kind)
+        self.n_dof = model.n_dof
+        self.name = model.name
+        self.single = seed_index is not None
+        self.n_seeds = self.warp_model.n_seeds
+        self._captured: dict[int, _Captured] = {}
+        self._last: tuple[list, list[np.ndarray]] | None = None  # (q rows, outputs) of the last evaluation
+        self.prepare(1)
+
+    def prepare(self, *n_states: int) -> None:
+        """Capture the calls for these batch sizes now (B = 1, a controller's, at construction): Warp's
+        CPU graph capture is process-wide, so capture from the main thread before worker threads run."""
+        for b in n_states:
+            if not 1 <= b <= MAX_CAPTURED_STATES:
+                raise ValueError(f"captured calls take 1..{MAX_CAPTURED_STATES} states, not {b}")
+            self._capture(int(b))
+
+    # ---- evaluation --------------------------------------------------------------------------
+    def _states(self, x: Any) -> np.ndarray:
+        """``[1, B, n]`` (broadcast to every seed where written) or, all seeds, ``[S, B, n]`` float64."""
+        x = np.asarray(x, dtype=np.float64)
+        if x.ndim == 2 and x.shape[1] == self.n_dof:
+            return x[None]
+        if x.ndim == 3 and not self.single and x.shape[0] == self.n_seeds and x.shape[2] == self.n_dof:
+            return x
+        want = "[B, n]" if self.single else "[B, n] or [S, B, n]"
+        raise ValueError(f"expected a {want} array with n = {self.n_dof}, got shape {x.shape}")
+
+    def _capture(self, b: int) -> _Captured:
+        if b not in self._captured:
+            call = self.warp_model.recorded_control(b)
+            bufs = [a.numpy() for a in (call.q, call.qd, call.qdd, call.tau)]
+            self._captured[b] = _Captured(call, *bufs, [a.numpy() for a in call.outputs])
+        return self._captured[b]
+
+    def _run(self, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray | None, tau: np.ndarray | None):
+        """Every output [S, B, ...] at the states (views of the call's buffers up to the next run)."""
+        b = q.shape[1]
+        if b <= MAX_CAPTURED_STATES:
+            c = self._capture(b)
+            c.load(q, qd, qdd, tau)
+            c.call.run()
+            out = c.out
+        else:
+            import warp as wp
+
+            s, n = self.n_seeds, self.n_dof
+            ins = [q, qd, np.zeros_like(q) if qdd is None else qdd, np.zeros_like(q) if tau is None else tau]
+            ins = [np.ascontiguousarray(np.broadcast_to(x, (s, b, n))) for x in ins]
+            ins = [wp.array(x, dtype=wp.float64) for x in ins]
+            outs = [
+                wp.zeros(shape, dtype=wp.float64)
+                for shape in [(s, b, n)] * 5 + [(s, b, n, n), (s, b), (s, b)]
+            ]
+            self.warp_model.control(*ins, outs)
+            out = [a.numpy() for a in outs]
+        self._last = (q.tolist(), out)
+        return out
+
+    def _cached(self, q: np.ndarray) -> list[np.ndarray] | None:
+        """The last evaluation's outputs if it was at exactly these positions, or at one position
+        (per seed) that all of these equal."""
+        if self._last is None:
+            return None
+        rows, out = self._last
+        ql = q.tolist()
+        if ql == rows:
+            return out
+        if all(len(r) == 1 for r in rows) and all(
+            x == r[0] for qs, r in zip(ql, rows, strict=True) for x in qs
+        ):
+            return [np.repeat(o, q.shape[1], axis=1) for o in out]
+        return None
+
+    def _ret(self, x: np.ndarray, copy: bool = True) -> np.ndarray:
+        """One seed's ``[B, ...]`` (or all seeds'), copied out of the call's buffers unless ``copy=False``."""
+        x = x[0] if self.single else x
+        return np.array(x) if copy else x
+
+    def terms(self, q, qd, qdd=None, tau=None) -> dict[str, np.ndarray]:
+        """Every quantity of one evaluation: ``qdd`` (forward at ``tau``), ``tau`` (inverse at
+        ``qdd``), ``hqdd``, ``c``, ``g`` ``[B, n]``, ``H [B, n, n]``, ``T``, ``V [B]`` (one seed; all seeds
+        ``[S, ...]``); missing ``qdd`` / ``tau`` are zero."""
+        q, qd = self._states(q), self._states(qd)
+        qdd = None if qdd is None else self._states(qdd)
+        tau = None if tau is None else self._states(tau)
+        out = self._run(q, qd, qdd, tau)
+        keys = ("qdd", "hqdd", "c", "g", "tau", "H", "T", "V")
+        return {k: self._ret(o) for k, o in zip(keys, out, strict=True)}
+
+    # ---- DynamicsModel -----------------------------------------------------------------------
+    def inverse(self, q, qd, qdd) -> np.ndarray:
+        """``tau = H qdd + c + g``; states sharing (q, qd) with the first share its evaluation."""
+        q, qd, qdd = self._states(q), self._states(qd), self._states(qdd)
+        if q.shape[1] > 1 and _same_rows(q) and _same_rows(qd):
+            _, _, c, g, _, h, _, _ = self._run(q[:, :1], qd[:, :1], None, None)
+            return self._ret(qdd @ h[:, 0].swapaxes(-1, -2) + (c + g), copy=False)
+        return self._ret(self._run(q, qd, qdd, None)[4])
+
+    def forward(self, q, qd, tau) -> np.ndarray:
+        """``qdd = H^-1 (tau - c - g)``."""
+        return self._ret(self._run(self._states(q), self._states(qd), None, self._states(tau))[0])
+
+    def decomposition(self, q, qd, qdd) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(H qdd, c, g)``, each ``[B, n]``."""
+        out = self._run(self._states(q), self._states(qd), self._states(qdd), None)
+        return self._ret(out[1]), self._ret(out[2]), self._ret(out[3])
+
+    def _at_rest(self, q) -> list[np.ndarray]:
+        q = self._states(q)
+        out = self._cached(q)
+        return out if out is not None else self._run(q, np.zeros_like(q), None, None)
+
+    def mass_matrix(self, q) -> np.ndarray:
+        return self._ret(self._at_rest(q)[5])
+
+    def gravity(self, q) -> np.ndarray:
+        return self._ret(self._at_rest(q)[3])
+
+    def coriolis(self, q, qd) -> np.ndarray:
+        return self._ret(self._run(self._states(q), self._states(qd), None, None)[2])
+
+    def energy(self, q, qd) -> tuple[np.ndarray, np.ndarray]:
+        """``(T = 1/2 qd^T H qd, V)`` in J, ``[B]`` each."""
+        q, qd = self._states(q), self._states(qd)
+        out = self._cached(q)
+        if out is None:
+            out = self._run(q, qd, None, None)
+        t = 0.5 * (qd[..., None, :] @ out[5] @ qd[..., :, None])[..., 0, 0]  # from H either way
+        return self._ret(t, copy=False), self._ret(out[7])
+
+
+# ---------------------------------------------------------------------------------------------- FF-NN
+
+
+class FeedForwardDynamics:
+    """Seed ``seed_index`` (or all: None) of the FF-NN baseline in float64 numpy (module docstring):
+    ``inverse = inverse_net([z(q), qd, qdd])``, ``forward = forward_net([z(q), qd, tau])``; H, c, g by
+    "f^-1 at structured points" in one batched call; ``energy`` raises EnergyNotAvailableError."""
+
+    def __init__(self, model: Any, seed_index: int | None = None):
+        if seed_index is not None and not -model.S <= seed_index < model.S:
+            raise IndexError(f"seed index {seed_index} out of range for {model.S} seeds")
+        seeds = range(model.S) if seed_index is None else [seed_index % model.S]
+        self.single = seed_index is not None
+        self.n_dof = model.n_dof
+        self.name = model.name
+        self.continuous = model.features.continuous
+        self.fwd = [NumpyMLP(model.forward_net, k) for k in seeds]
+        self.inv = [NumpyMLP(model.inverse_net, k) for k in seeds]
+
+    def _eval(self, nets: list[NumpyMLP], q, qd, x) -> np.ndarray:
+        q, qd, x = _f64(q), _f64(qd), _f64(x)
+        if q.ndim == 3 and not self.single:  # [S, B, n]: seed s on its own states
+            return np.stack([self._eval([net], *a)[0] for net, *a in zip(nets, q, qd, x, strict=True)])
+        if q.ndim != 2 or q.shape[-1] != self.n_dof:
+            raise ValueError(f"expected a [B, n] array with n = {self.n_dof}, got shape {q.shape}")
+        inp = np.concatenate([features(q, self.continuous), qd, x], -1)
+        out = [net(inp) for net in nets]
+        return out[0] if self.single else np.stack(out)
+
+    def inverse(self, q, qd, qdd) -> np.ndarray:
+        return self._eval(self.inv, q, qd, qdd)
+
+    def forward(self, q, qd, tau) -> np.ndarray:
+        return self._eval(self.fwd, q, qd, tau)
+
+    def _structured(self, q, qd) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(H, c, g) from f^-1 at (q, 0, 0), (q, qd, 0) and (q, 0, e_i): one batched call; q [B, n]."""
+        q, qd = _f64(q), _f64(qd)
+        if q.ndim != 2:
+            raise ValueError(f"expected a [B, n] array, got shape {q.shape}")
+        b, n = q.shape
+        vv, aa = np.zeros((b, n + 2, n)), np.zeros((b, n + 2, n))
+        vv[:, 1] = qd
+        aa[:, 2:] = np.eye(n)
+        tau = self.inverse(np.repeat(q, n + 2, 0), vv.reshape(-1, n), aa.reshape(-1, n))
+        tau = tau.reshape(*tau.shape[:-2], b, n + 2, n)
+        g = tau[..., 0, :]
+        return np.swapaxes(tau[..., 2:, :] - g[..., None, :], -1, -2), tau[..., 1, :] - g, g
+
+    def mass_matrix(self, q) -> np.ndarray:
+        return self._structured(q, np.zeros_like(_f64(q)))[0]
+
+    def coriolis(self, q, qd) -> np.ndarray:
+        return self._structured(q, qd)[1]
+
+    def gravity(self, q) -> np.ndarray:
+        return self._structured(q, np.zeros_like(_f64(q)))[2]
+
+    def energy(self, q, qd):
+        raise EnergyNotAvailableError(
+            "ffnn (feed-forward baseline) has no energy model: it learns forward and inverse maps only"
+        )
+
+
+# ---------------------------------------------------------------------------------------------- actuated
+
+
+class ActuatedDynamics:
+    """An :class:`learners.models.actuation.Actuated` model as a float64 numpy DynamicsModel: the inner
+    model's view (``inner.dynamics``) with, around it, the torque scale s, the friction law and the
+    black-box actuator G(q) of one seed (or all): ``u = s G^-1 (tau_rb' + f'(qd))`` and
+    ``qdd = inner.forward(q, qd, G u / s - f')``; H, c, g, T, V are s times the inner model's."""
+
+    def __init__(self, model: Any, seed_index: int | None = None):
+        from learners.models.actuation import friction_force  # (actuation imports this module)
+
+        self._law = friction_force
+        self.inner = model.inner.dynamics(seed_index)
+        self.n_dof = model.n_dof
+        self.name = model.name
+        self.single = seed_index is not None
+        self.s = float(model.scale())
+        sel = slice(None) if seed_index is None else slice(seed_index % model.S, seed_index % model.S + 1)
+        self.friction_cfg = None if model.friction is None else model.friction.cfg
+        self.coefficients = {}
+        if model.friction is not None:  # [S', n], the friction law's coefficients in model units
+            co = model.friction.coefficients()
+            self.coefficients = {k: v.detach()[sel].double().numpy()[:, None, :] for k, v in co.items()}
+        self.g_nets = None
+        if model.g_net is not None:
+            seeds = range(model.S)[sel]
+            self.g_nets = [NumpyMLP(model.g_net, k) for k in seeds]
+            self.continuous = model.features.continuous
+
+    def _lead(self, x: Any) -> np.ndarray:
+        """``[S', B, n]`` (S' = 1 for one seed)."""
+        x = _f64(x)
+        return x[None] if x.ndim == 2 else x
+
+    def _ret(self, x: np.ndarray) -> np.ndarray:
+        return x[0] if self.single else x
+
+    def friction(self, qd) -> np.ndarray:
+        """``f(qd) = s f'(qd)`` in N m (zero without friction)."""
+        if self.friction_cfg is None:
+            return np.zeros_like(_f64(qd))
+        f = self._law(self._lead(qd), self.coefficients, self.friction_cfg.v_eps, self.friction_cfg.sign)
+        return self._ret(self.s * f)
+
+    def actuator_matrix(self, q) -> np.ndarray | None:
+        """``G(q) [B, n, n]`` (None for the white-box actuator)."""
+        if self.g_nets is None:
+            return None
+        q = self._lead(q)
+        n = self.n_dof
+        qs = q if q.shape[0] == len(self.g_nets) else np.broadcast_to(q, (len(self.g_nets), *q.shape[1:]))
+        g = np.stack([net(features(x, self.continuous)) for net, x in zip(self.g_nets, qs, strict=True)])
+        return self._ret(np.eye(n) + g.reshape(*g.shape[:-1], n, n))
+
+    def inverse(self, q, qd, qdd) -> np.ndarray:
+        rhs = self.s * _f64(self.inner.inverse(q, qd, qdd)) + self.friction(qd)
+        g = self.actuator_matrix(q)
+        return rhs if g is None else np.linalg.solve(g, rhs[..., None])[..., 0]
+
+    def forward(self, q, qd, tau) -> np.ndarray:
+        g = self.actuator_matrix(q)
+        u = _f64(tau) if g is None else (g @ _f64(tau)[..., None])[..., 0]
+        return self.inner.forward(q, qd, (u - self.friction(qd)) / self.s)
+
+    def mass_matrix(self, q) -> np.ndarray:
+        return self.s * _f64(self.inner.mass_matrix(q))
+
+    def coriolis(self, q, qd) -> np.ndarray:
+        return self.s * _f64(self.inner.coriolis(q, qd))
+
+    def gravity(self, q) -> np.ndarray:
+        return self.s * _f64(self.inner.gravity(q))
+
+    def energy(self, q, qd) -> tuple[np.ndarray, np.ndarray]:
+        t, v = self.inner.energy(q, qd)
+        return self.s * _f64(t), self.s * _f64(v)
+
+
+# ---------------------------------------------------------------------------------------------- black box
+
+
+class _EnergyNetDynamics:
+    """One seed (or all) of a black-box energy network ``E(z(q), v)`` (``L(q, qd)`` or ``H(q, p)``) in
+    numpy: per seed :meth:`_derivs` gives ``E, E_q, E_v, E_vv, E_vq`` as ``_EnergyNetModel._derivs``."""
+
+    def __init__(self, model: Any, seed_index: int | None = None):
+        from learners.models.blackbox import HESSIAN_RCOND
+
+        if seed_index is not None and not -model.S <= seed_index < model.S:
+            raise IndexError(f"seed index {seed_index} out of range for {model.S} seeds")
+        self.hessian_rcond = HESSIAN_RCOND
+        self.single = seed_index is not None
+        self.n_dof = model.n_dof
+        self.name = model.name
+        self.continuous = model.features.continuous
+        seeds = range(model.S) if seed_index is None else [seed_index % model.S]
+        self.nets = [NumpyMLP(model.net, k) for k in seeds]
+
+    def _derivs(self, net: NumpyMLP, q: np.ndarray, v: np.ndarray):
+        z, dz = features(q, self.continuous, jacobian=True)
+        m, n = z.shape[1], self.n_dof
+        y, jac, hr = net.derivatives(np.concatenate([z, v], -1), range(m, m + n))
+        jac, hr = jac[:, 0], hr[:, 0]
+        e_q = np.einsum("bm,bmn->bn", jac[:, :m], dz)
+        e_vv = hr[..., m:]
+        return y[:, 0], e_q, jac[:, m:], 0.5 * (e_vv + np.swapaxes(e_vv, -1, -2)), hr[..., :m] @ dz
+
+    def _map(self, fn, *xs):
+        """``fn(net, *xs_s)`` for one seed, or stacked over the seeds ([B, n] inputs broadcast)."""
+        xs = [_f64(x) for x in xs]
+        if self.single or all(x.ndim == 2 for x in xs):
+            for x in xs:
+                if x.ndim != 2 or x.shape[-1] != self.n_dof:
+                    raise ValueError(f"expected a [B, n] array with n = {self.n_dof}, got shape {x.shape}")
+            out = [fn(net, *xs) for net in self.nets]
+        else:
+            xs = [np.broadcast_to(x, (len(self.nets), *x.shape[-2:])) for x in xs]
+            out = [fn(net, *(x[k] for x in xs)) for k, net in enumerate(self.nets)]
+        if isinstance(out[0], tuple):
+            return tuple(o[0] if self.single else np.stack(o) for o in zip(*out, strict=True))
+        return out[0] if self.single else np.stack(out)
+
+    def _valid(self, a: np.ndarray) -> np.ndarray:
+        """``[B]`` True where the symmetric ``a`` is positive definite and well conditioned."""
+        eig = np.linalg.eigvalsh(np.where(np.isfinite(a), a, 0.0))
+        hi = np.abs(eig).max(-1)
+        return np.isfinite(a).all((-1, -2)) & (eig[..., 0] > self.hessian_rcond * hi) & (hi > 0)
+
+    def _safe_solve(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        """``a x = b`` where ``a`` is regular (``|lambda|_min > rcond |lambda|_max``), NaN elsewhere."""
+        eig = np.linalg.eigvalsh(np.where(np.isfinite(a), a, 0.0))
+        hi = np.abs(eig).max(-1)
+        ok = np.isfinite(a).all((-1, -2)) & (np.abs(eig).min(-1) > self.hessian_rcond * hi) & (hi > 0)
+        a = np.where(ok[:, None, None], a, np.eye(a.shape[-1]))
+        x = np.linalg.solve(a, np.where(ok[:, None], b, 0.0)[..., None])[..., 0]
+        return np.where(ok[:, None], x, np.nan)
+
+    def forward(self, q, qd, tau) -> np.ndarray:
+        """``qdd``; raises SingularHessianError (``mask``: the undefined samples) where the forward map is
+        undefined, as the torch view (``forward_checked`` returns ``(qdd, valid)`` instead)."""
+        qdd, ok = self.forward_checked(q, qd, tau)
+        if not ok.all():
+            raise SingularHessianError(
+                f"{self.name}: the Hessian d2L/dqd2 is singular or indefinite at {int((~ok).sum())} of "
+                f"{ok.size} samples; use forward_checked() for the per-sample mask",
+                mask=~ok,
+            )
+        return qdd
+
+    # components by f^-1 at structured points (learners.models.base)
+    def gravity(self, q) -> np.ndarray:
+        z = np.zeros_like(_f64(q))
+        return self.inverse(q, z, z)
+
+    def coriolis(self, q, qd) -> np.ndarray:
+        z = np.zeros_like(_f64(q))
+        return self.inverse(q, qd, z) - self.inverse(q, z, z)
+
+
+class BlackBoxLagrangianDynamics(_EnergyNetDynamics):
+    """``delan-blackbox`` of one seed (or all) in numpy (module docstring): Euler-Lagrange with
+    ``L_qdqd`` from the network's Hessian rows; ``forward`` raises SingularHessianError (with the mask)
+    where ``L_qdqd`` is singular or indefinite, ``forward_checked`` returns ``(qdd, valid)``."""
+
+    def inverse(self, q, qd, qdd) -> np.ndarray:
+        def one(net, q, qd, qdd):
+            _, l_q, _, l_vv, l_vq = self._derivs(net, q, qd)
+            return (l_vv @ qdd[..., None] + l_vq @ qd[..., None])[..., 0] - l_q
+
+        return self._map(one, q, qd, qdd)
+
+    def forward_checked(self, q, qd, tau) -> tuple[np.ndarray, np.ndarray]:
+        def one(net, q, qd, tau):
+            _, l_q, _, l_vv, l_vq = self._derivs(net, q, qd)
+            ok = self._valid(l_vv)
+            rhs = tau - (l_vq @ qd[..., None])[..., 0] + l_q
+            a = np.where(ok[:, None, None], l_vv, np.eye(self.n_dof))
+            qdd = np.linalg.solve(a, rhs[..., None])[..., 0]
+            return np.where(ok[:, None], qdd, np.nan), ok
+
+        return self._map(one, q, qd, tau)
+
+    def mass_matrix(self, q) -> np.ndarray:
+        return self._map(lambda net, q: self._derivs(net, q, np.zeros_like(q))[3], q)
+
+    def energy(self, q, qd) -> tuple[np.ndarray, np.ndarray]:
+        """``T = qd . L_qd - L + L(q, 0)``, ``V = -L(q, 0)`` (the torch model's split)."""
+
+        def one(net, q, qd):
+            lag, _, l_v, _, _ = self._derivs(net, q, qd)
+            l0 = self._derivs(net, q, np.zeros_like(qd))[0]
+            return (qd * l_v).sum(-1) - lag + l0, -l0
+
+        return self._map(one, q, qd)
+
+
+class BlackBoxHamiltonianDynamics(_EnergyNetDynamics):
+    """``hnn-blackbox`` of one seed (or all) in numpy (module docstring): p from qd by Newton's method
+    on ``H_p(q, p) = qd`` (NaN where it does not converge), then Hamilton's equations."""
+
+    def __init__(self, model: Any, seed_index: int | None = None):
+        super().__init__(model, seed_index)
+        self.newton_iterations = model.newton_iterations
+
+    def _native(self, net: NumpyMLP, q: np.ndarray, qd: np.ndarray):
+        """``(ok [B], derivatives at p)``: p with ``H_p(q, p) = qd`` by Newton's method from p = 0, the
+        network's derivatives there (the residual check's evaluation, reused); ``ok`` False where it did
+        not converge (the callers return NaN there, as the torch model's NaN p does)."""
+        p = np.zeros_like(qd)
+        for _ in range(self.newton_iterations):
+            _, _, h_p, h_pp, _ = self._derivs(net, q, p)
+            p = p - self._safe_solve(h_pp, h_p - qd)
+        d = self._derivs(net, q, p)
+        res = d[2] - qd
+        ok = np.isfinite(p).all(-1) & (np.abs(res).max(-1) <= 1e-6 * (1.0 + np.abs(qd).max(-1)))
+        return ok, d
+
+    def forward_checked(self, q, qd, tau) -> tuple[np.ndarray, np.ndarray]:
+        """``(qdd, valid)``: NaN rows where p(q, qd) did not converge."""
+
+        def one(net, q, qd, tau):
+            ok, (_, h_q, _, h_pp, h_pq) = self._native(net, q, qd)
+            qdd = (h_pq @ qd[..., None] + h_pp @ (tau - h_q)[..., None])[..., 0]
+            qdd = np.where(ok[:, None], qdd, np.nan)
+            return qdd, np.isfinite(qdd).all(-1)
+
+        return self._map(one, q, qd, tau)
+
+    def inverse(self, q, qd, qdd) -> np.ndarray:
+        def one(net, q, qd, qdd):
+            ok, (_, h_q, _, h_pp, h_pq) = self._native(net, q, qd)
+            tau = self._safe_solve(h_pp, qdd - (h_pq @ qd[..., None])[..., 0]) + h_q
+            return np.where(ok[:, None], tau, np.nan)
+
+        return self._map(one, q, qd, qdd)
+
+    def mass_matrix(self, q) -> np.ndarray:
+        def one(net, q):
+            h_pp = self._derivs(net, q, np.zeros_like(q))[3]
+            eye = np.eye(self.n_dof)
+            return np.stack([self._safe_solve(h_pp, np.broadcast_to(e, q.shape)) for e in eye], -1)
+
+        return self._map(one, q)
+
+    def energy(self, q, qd) -> tuple[np.ndarray, np.ndarray]:
+        """``T = H(q, p) - H(q, 0)``, ``V = H(q, 0)`` with p from qd."""
+
+        def one(net, q, qd):
+            ok, (ham, *_) = self._native(net, q, qd)
+            pot = self._derivs(net, q, np.zeros_like(qd))[0]
+            return np.where(ok, ham - pot, np.nan), pot
+
+        return self._map(one, q, qd)

@@ -1,0 +1,118 @@
+"""Buffers of :class:`warp_kernels.structured.StructuredModel`: per-layer workspaces of the
+lane-block path, the single-state path's views and scratch, and the captured calls (plain dataclasses
+of ``wp.array``s; no kernels here)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import warp as wp
+
+
+@dataclass
+class NetBuffers:
+    """One network's buffers. Per layer, in lane blocks (values [S, NB, rows], tangents
+    [S, NB, n, rows] of LANES-vectors): pre-activation z, jz; output h, jh; adjoints adj_z, adj_jz.
+    The head output and its adjoint also per state: head [S, B, rows (+ 2 n cached diagonal rows
+    for a Cholesky head)], jhead [S, B, n, rows]."""
+
+    z: list[wp.array]
+    jz: list[wp.array]
+    h: list[wp.array]
+    jh: list[wp.array]
+    adj_z: list[wp.array]
+    adj_jz: list[wp.array]
+    head: wp.array
+    jhead: wp.array
+    adj_head: wp.array
+    adj_jhead: wp.array
+
+
+@dataclass
+class Workspace:
+    """Scratch arrays for S x B states (network activations, tangents, adjoints, top-level)."""
+
+    n_blocks: int
+    x: wp.array
+    jx: wp.array
+    adj_x: wp.array
+    adj_jx: wp.array
+    nets: dict[str, NetBuffers]
+    ld: wp.array
+    ch: wp.array
+    vec: wp.array
+    zeros: wp.array
+    adj_q: wp.array
+    adj_v: wp.array
+    adj_tau: wp.array
+    ld_blk: wp.array
+    ch_blk: wp.array
+    dyn_blk: wp.array
+    tmp: list[wp.array] = field(default_factory=list)
+
+
+@dataclass
+class RowWorkspace:
+    """Lane-vector weight views and per-state scratch of the single-state path (``row_kernels``):
+    per network the (w1, wh) lane views and the head rows / tangents; the shared layer scratch; the
+    dynamics workspace; and outputs / a zero input for calls that need only part of the results."""
+
+    views: dict[str, tuple[wp.array, wp.array]]
+    scratch: list[wp.array]
+    heads: dict[str, tuple[wp.array, wp.array]]
+    ld: wp.array
+    ch: wp.array
+    vec: wp.array
+    zeros: wp.array
+    outs: list[wp.array]
+
+
+@dataclass
+class ControlCall:
+    """Every quantity a controller needs at fixed states, captured (``StructuredModel.recorded_control``).
+
+    Inputs ``q, qd, qdd, tau [S, B, n]`` (S = 1 for one chosen seed). Outputs, in (q, qd)
+    coordinates for both kinds: ``qdd_out`` the forward model at ``tau``; ``hqdd, c, g`` and their sum
+    ``tau_out`` the inverse model at ``qdd``; ``h [S, B, n, n]`` the mass matrix H; ``t, v [S, B]`` the
+    kinetic energy at ``qd`` and the potential (J). Write the inputs, ``run()``, read the outputs."""
+
+    q: wp.array
+    qd: wp.array
+    qdd: wp.array
+    tau: wp.array
+    qdd_out: wp.array
+    hqdd: wp.array
+    c: wp.array
+    g: wp.array
+    tau_out: wp.array
+    h: wp.array
+    t: wp.array
+    v: wp.array
+    graph: Any
+
+    @property
+    def outputs(self) -> list[wp.array]:
+        """The outputs in the order of ``StructuredModel.control``."""
+        return [self.qdd_out, self.hqdd, self.c, self.g, self.tau_out, self.h, self.t, self.v]
+
+    def run(self) -> None:
+        wp.capture_launch(self.graph)
+
+
+@dataclass
+class RecordedCall:
+    """A captured evaluation over fixed buffers (see ``StructuredModel.recorded``).
+
+    For the Hamiltonian "forward", ``out`` is pdot and ``other`` qdot."""
+
+    x: wp.array
+    v: wp.array
+    a: wp.array
+    out: wp.array
+    other: wp.array
+    graph: Any
+
+    def run(self) -> wp.array:
+        wp.capture_launch(self.graph)
+        return self.out
