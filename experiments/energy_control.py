@@ -9,9 +9,9 @@
    ``chunk_s`` recordings until ``collect_s`` seconds are recorded (MCAP, one file per chunk);
 2. **pipeline**: each recording -> zero-phase low-pass -> finite differences
    (:func:`hil_emulator.pipeline.mcap_to_dataset`); the last chunk is held out as a test set;
-3. **train** system identification (:func:`experiments.control_models.fit_sysid`: least squares on
+3. **train** system identification (:func:`experiments.control_training.fit_sysid`: least squares on
    the kinematic tree's regressor with viscous + Coulomb friction, ridge toward the nominal
-   parameters) and DeLaN (:func:`experiments.control_models.train_delan`: the
+   parameters) and DeLaN (:func:`experiments.control_training.train_delan`: the
    structured Lagrangian with learned friction and a torque scale, S seeds stacked); the controllers
    run each seed's ``dynamics(k)`` view (the Warp control call);
 4. **swing up** with the analytic, sysid and DeLaN models on the emulator for ``seeds`` hardware
@@ -33,7 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
-from experiments.control_models import fit_sysid, train_delan
+from experiments.control_training import fit_sysid, train_delan
 from experiments.progress import Report, Steps, no_report
 from hil_emulator.errors import EnergyNotAvailableError, HilConfigError, McapSchemaError
 from learners.metrics import PASSIVE_VAR_FLOOR, tau_nmse

@@ -22,7 +22,7 @@ and on the joint side (what the task needs).
 The plant is the WAM's float64 rigid-body model (:func:`sim.rigid_body.rigid_body_model`: the kinematic
 tree of its Newton model, validated against Newton in ``tests/test_sim_rigid_body.py``), integrated
 through captured Warp graphs (the emulator runs faster than real time); the same model is the
-``analytic`` controller model. ``sysid`` is :func:`experiments.control_models.fit_sysid` on the tree
+``analytic`` controller model. ``sysid`` is :func:`experiments.control_training.fit_sysid` on the tree
 regressor, rows weighted by 1 / std of each joint's torque.
 
 Writes ``metrics.json``, ``report.md``, ``tracking_mse.png``.
@@ -37,7 +37,7 @@ from pathlib import Path
 
 import numpy as np
 
-from experiments.control_models import fit_sysid, train_delan, train_ffnn
+from experiments.control_training import fit_sysid, train_delan, train_ffnn
 from experiments.progress import Report, Steps, no_report
 from hil_emulator.controllers import CosineReference
 from learners.metrics import PASSIVE_VAR_FLOOR, tau_nmse

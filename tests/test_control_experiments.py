@@ -16,7 +16,7 @@ from figure_checks import assert_png_shows, assert_png_size, errorbar_series
 from experiments import control_report as cr
 from experiments import energy_control as ec
 from experiments import inverse_dynamics_control as idc
-from experiments.control_models import fit_sysid, train_delan
+from experiments.control_training import fit_sysid, train_delan
 from hil_emulator import TICK_NS
 from learners.metrics import PASSIVE_VAR_FLOOR, tau_nmse
 from sim import analytic_model, load_system

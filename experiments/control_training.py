@@ -1,5 +1,5 @@
-"""Training of the control experiments' learned models: DeLaN (with friction and a torque scale) and
-the FF-NN.
+"""Training of the control experiments' learned models -- configuration of :mod:`learners` only: DeLaN
+(with friction and a torque scale), the FF-NN and the system identification.
 
 :func:`train_delan` and :func:`train_ffnn` train the learned models through :mod:`learners.training`
 (the DeLaN with learned viscous + Coulomb friction and a torque scale, the friction and actuator
