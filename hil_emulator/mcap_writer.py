@@ -332,7 +332,7 @@ class McapLogWriter:
             return
         try:  # finished, but kept under the temporary name: the target stays as it was
             self.close(commit=False)
-        except Exception:
+        except Exception:  # the body's exception propagates; a failing close must not mask it
             self.abort()
 
 
