@@ -61,7 +61,7 @@ class BarSink:
             self.bar.total = total
         self.bar.n = min(done, total) if total > 0 else done
         self.bar.set_postfix_str(what, refresh=False)
-        self.bar.refresh()
+        self.bar.update(0)  # redraws at most every mininterval (a log file gets one line per interval)
 
 
 @contextlib.contextmanager
@@ -105,8 +105,11 @@ def read_progress(path: str | Path) -> dict | None:
 class Steps:
     """Report progress over named steps of known relative cost: ``steps.finish(name)`` after each.
 
-    >>> s = Steps(no_report, {"collect": 1.0, "train": 3.0})
-    >>> s.start("train")  # reports 1.0 of 4.0, "train"
+    >>> s = Steps(print, {"collect": 1.0, "train": 3.0})
+    >>> s.start("collect")
+    0.0 4.0 collect
+    >>> s.finish("collect")
+    1.0 4.0 collect done
     """
 
     def __init__(self, report: Report, costs: dict[str, float]):

@@ -50,42 +50,27 @@ def _done(folder: Path, quick: bool) -> bool:
     return isinstance(info, dict) and info.get("quick") == quick
 
 
-def run_experiment(name: str, out: str, quick: bool, report=None) -> dict:
-    """Run one experiment into ``out/name`` and stamp it done; returns its metrics. ``report``
-    (default: ``out/name/progress.json``) receives its progress."""
+def run_experiment(name: str, module: str, out: str, quick: bool, report=None) -> dict:
+    """Run experiment ``name`` (``module.run``) into ``out/name`` and stamp it done; returns its
+    metrics. ``report`` (default: ``out/name/progress.json``) receives its progress."""
     folder = Path(out) / name
     folder.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    module = importlib.import_module(EXPERIMENTS[name])
     report = report or FileSink(folder / PROGRESS_FILE)
-    metrics = module.run(folder, quick=quick, progress=False, report=report)
+    metrics = importlib.import_module(module).run(folder, quick=quick, progress=False, report=report)
     wall = time.perf_counter() - t0
     write_text_atomic(folder / "done.json", json.dumps({"quick": quick, "wall_s": wall}))
     return metrics
 
 
-def run_experiment_logged(name: str, out: str, quick: bool) -> dict:
+def run_experiment_logged(name: str, module: str, out: str, quick: bool) -> dict:
     """:func:`run_experiment` with this process's output in ``out/name/worker.log`` (Ray workers)."""
     from experiments.cli import configure_process
     from experiments.ray_engine import task_log
 
     configure_process()  # a Ray worker is a process of its own
     with task_log(Path(out) / name / WORKER_LOG):
-        return run_experiment(name, out, quick)
-
-
-def available() -> list[str]:
-    """Experiments whose module is installed (all three once every issue has landed)."""
-    names = []
-    for name, module in EXPERIMENTS.items():
-        try:
-            importlib.import_module(module)
-        except ModuleNotFoundError as exc:
-            if exc.name != module:
-                raise
-            continue
-        names.append(name)
-    return names
+        return run_experiment(name, module, out, quick)
 
 
 def run_all(
@@ -96,9 +81,12 @@ def run_all(
     address: str | None = None,
     log=print,
     overwrite: bool = False,
+    experiments: dict[str, str] | None = None,
 ) -> dict:
-    """Run every available experiment into ``out/<name>`` (those already done there are skipped
+    """Run every experiment into ``out/<name>`` (those already done there are skipped
     unless ``overwrite``) and write the combined report; returns the combined metrics.
+    ``experiments``: name -> module with ``run(folder, quick, progress, report)`` (default
+    :data:`EXPERIMENTS`, the paper's).
 
     Raises:
         ExperimentError: an unknown engine, or an experiment failed (the others still ran).
@@ -107,27 +95,28 @@ def run_all(
         raise ExperimentError(f"unknown engine {engine!r}; use 'local' or 'ray'")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    names = available()
+    experiments = EXPERIMENTS if experiments is None else experiments
+    names = list(experiments)
     todo = [n for n in names if overwrite or not _done(out / n, quick)]
     for name in sorted(set(names) - set(todo)):
         log(f"{name}: already done in {out / name}")
     if engine == "local":
-        errors = _run_local(todo, out, quick, log)
+        errors = _run_local({n: experiments[n] for n in todo}, out, quick, log)
     else:
-        errors = _run_ray(todo, out, quick, workers, address, log)
+        errors = _run_ray({n: experiments[n] for n in todo}, out, quick, workers, address, log)
     summary = write_summary(out, names, quick)
     if errors:
         raise ExperimentError("; ".join(f"{n} failed: {e}" for n, e in errors.items()))
     return summary
 
 
-def _run_local(todo: list[str], out: Path, quick: bool, log) -> dict[str, str]:
+def _run_local(todo: dict[str, str], out: Path, quick: bool, log) -> dict[str, str]:
     errors: dict[str, str] = {}
     for i, name in enumerate(todo):
         log(f"{name}: running ({'quick' if quick else 'full'}) in this process")
         with progress_bar(name, total=1.0, position=0) as bar:
             try:
-                run_experiment(name, str(out), quick, report=BarSink(bar))
+                run_experiment(name, todo[name], str(out), quick, report=BarSink(bar))
             except DelanError as exc:  # a user-facing failure: report it, run the other experiments
                 errors[name] = f"{type(exc).__name__}: {exc}"
         log(f"{name}: {'failed' if name in errors else 'done'} ({i + 1}/{len(todo)})")
@@ -145,7 +134,7 @@ def _worker_failure(exc: BaseException, log_path: Path) -> str:
     return f"{task_failure(exc)} (log: {log_path})"
 
 
-def _run_ray(todo: list[str], out: Path, quick: bool, workers: int, address: str | None, log) -> dict:
+def _run_ray(todo: dict[str, str], out: Path, quick: bool, workers: int, address: str | None, log) -> dict:
     from experiments.ray_engine import start_ray
 
     ray = start_ray(workers, address)
@@ -153,7 +142,7 @@ def _run_ray(todo: list[str], out: Path, quick: bool, workers: int, address: str
     for name in todo:  # a stale progress file from an earlier run would show as this run's progress
         (out / name / PROGRESS_FILE).unlink(missing_ok=True)
         log(f"{name}: submitted to Ray; its output goes to {out / name / WORKER_LOG}")
-    refs = {remote.remote(name, str(out.resolve()), quick): name for name in todo}
+    refs = {remote.remote(name, module, str(out.resolve()), quick): name for name, module in todo.items()}
     bars = {name: progress_bar(name, total=1.0, position=i) for i, name in enumerate(todo)}
     errors: dict[str, str] = {}
     waiting = list(refs)

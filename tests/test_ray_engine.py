@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from experiments.progress import FileSink, Steps, read_progress
+from experiments.progress import read_progress
 from experiments.ray_engine import private_instance_env, task_log
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -99,18 +99,40 @@ def test_task_log_captures_c_level_output_and_restores_the_terminal(tmp_path, ca
     assert capfd.readouterr().out == "after\n"
 
 
-def test_progress_file_reports_steps_by_cost(tmp_path):
-    path = tmp_path / "progress.json"
-    steps = Steps(FileSink(path), {"collect": 1.0, "train": 3.0})
-    assert read_progress(path) is None
-    steps.start("collect")
-    steps.finish("collect")
-    steps.start("train")
-    assert {k: read_progress(path)[k] for k in ("done", "total", "what")} == {
-        "done": 1.0,
-        "total": 4.0,
-        "what": "train",
-    }
-    path.write_text("[1, 2]")
-    with pytest.raises(ValueError, match="not a progress record"):
-        read_progress(path)
+TINY_EXPERIMENT = """
+    import json
+    from experiments.progress import Steps
+
+    def run(folder, quick, progress, report):
+        print("tiny experiment running", flush=True)
+        steps = Steps(report, {"collect": 1.0, "fit": 2.0})
+        for name in ("collect", "fit"):
+            steps.start(name)
+            steps.finish(name)
+        (folder / "metrics.json").write_text(json.dumps({"score": 0.5}))
+        return {"score": 0.5}
+"""
+
+
+@pytest.mark.slow
+def test_ray_reproduce_shows_progress_and_keeps_the_worker_output_in_the_run_folder(tmp_path):
+    (tmp_path / "tiny_experiment.py").write_text(textwrap.dedent(TINY_EXPERIMENT))
+    home = tmp_path / "home"
+    home.mkdir()
+    out = tmp_path / "out"
+    proc = _python(
+        f"""
+        from experiments.reproduce_all import run_all
+        tiny = {{"tiny": "tiny_experiment"}}
+        print("METRICS", run_all({str(out)!r}, quick=True, engine="ray", workers=1, experiments=tiny))
+        """,
+        {**_clean_env(home), "PYTHONPATH": f"{ROOT}{os.pathsep}{tmp_path}"},
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "METRICS {'tiny': {'score': 0.5}}" in proc.stdout
+    assert f"tiny: submitted to Ray; its output goes to {out / 'tiny' / 'worker.log'}" in proc.stdout
+    bar_lines = proc.stderr.replace("\r", "\n").splitlines()
+    assert any(line.startswith("tiny: 100%") and "done" in line for line in bar_lines), proc.stderr[-2000:]
+    assert "tiny experiment running" in (out / "tiny" / "worker.log").read_text()
+    record = read_progress(out / "tiny" / "progress.json")
+    assert (record["done"], record["total"], record["what"]) == (3.0, 3.0, "fit done")
