@@ -166,7 +166,6 @@ def test_model_prediction_writes_the_contract(tmp_path):
 def test_warp_rollout_agrees_with_torch_rk4(name):
     import torch
 
-    pytest.importorskip("warp")
     model = build_model(name, 2, [0, 1], width=16, continuous=[True, True], dtype=torch.float64)
     rng = np.random.default_rng(0)
     q0, qd0, tau = rng.normal(size=(2, 2)), np.zeros((2, 2)), 0.1 * rng.normal(size=(2, 20, 2))

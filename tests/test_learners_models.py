@@ -134,7 +134,6 @@ def test_sysid_recovers_known_parameters_on_synthetic_data(consistent):
 
 
 def test_warp_bridge_agrees_with_reference():
-    pytest.importorskip("warp")
     ref = _model("delan-structured")
     fast = _model("delan-structured", use_warp=True)
     fast.load_state_dict(ref.state_dict())

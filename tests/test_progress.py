@@ -4,15 +4,13 @@ reproduce driver showing an experiment's steps (experiments.progress, experiment
 from __future__ import annotations
 
 import textwrap
-import time
 
 import pytest
 
 from experiments import progress as P
 from experiments import reproduce_all as R
 
-BAR_INTERVAL_S = 0.2  # the off-TTY interval the bar test runs with
-BAR_REPORTS, BAR_SLEEP_S = 60, 0.01  # ~0.6 s of reports: at most a line per interval, plus the final one
+BAR_REPORTS = 50  # reports well inside one off-TTY interval: the bar draws its first and last line only
 
 
 def test_file_sink_keeps_the_last_report_and_leaves_no_temporary_file(tmp_path):
@@ -42,18 +40,15 @@ def test_progress_file_reports_steps_by_cost(tmp_path):
         P.read_progress(path)
 
 
-def test_a_bar_off_a_terminal_prints_at_most_a_line_per_interval(monkeypatch, capsys):
-    monkeypatch.setattr(P, "NON_TTY_INTERVAL_S", BAR_INTERVAL_S)
-    t0 = time.perf_counter()
-    with P.progress_bar("exp", total=1.0) as bar:
+def test_a_bar_off_a_terminal_prints_at_most_a_line_per_interval(capsys):
+    with P.progress_bar("exp", total=1.0) as bar:  # NON_TTY_INTERVAL_S = 30 s: no redraw in between
         sink = P.BarSink(bar)
         for k in range(BAR_REPORTS):
             sink(k + 1, BAR_REPORTS, f"step {k + 1}")
-            time.sleep(BAR_SLEEP_S)
-    elapsed = time.perf_counter() - t0
     lines = [line for line in capsys.readouterr().err.replace("\r", "\n").splitlines() if line.strip()]
-    assert 1 <= len(lines) <= elapsed / BAR_INTERVAL_S + 2
-    assert lines[-1].startswith("exp: 100%") and f"step {BAR_REPORTS}" in lines[-1]
+    assert len(lines) == 2, lines
+    assert lines[0].startswith("exp:   0%") and lines[-1].startswith("exp: 100%")
+    assert f"step {BAR_REPORTS}" in lines[-1]
 
 
 TINY_EXPERIMENT = """
