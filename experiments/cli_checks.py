@@ -128,6 +128,22 @@ def check_system(option: str, value: str | None) -> str | None:
     return value
 
 
+def check_names(
+    option: str, value: str | None, known: tuple[str, ...], default: tuple[str, ...] | None, what: str
+):
+    """The names of the comma-separated ``value`` (``default`` when the option is not given), each one
+    of ``known``; raises ArgumentError naming the option, the unknown ``what`` (e.g. "system") names
+    and the known ones."""
+    if value is None:
+        return default
+    names = tuple(value.split(","))
+    bad = [n for n in names if n not in known]
+    if bad:
+        unknown = ", ".join(map(repr, bad))
+        raise ArgumentError(f"{option}: unknown {what}(s) {unknown}; known: {', '.join(known)}")
+    return names
+
+
 def check_output_file(option: str, path: str | os.PathLike | None, suffix: str | None = None) -> Path | None:
     """An output file that can be written (None passes): see :func:`sim.outputs.check_output_file`."""
     if path is None:

@@ -39,16 +39,9 @@ def _model_prediction(args) -> int:
     from experiments import cli_checks as C
     from experiments.model_prediction import DATASETS, MODELS, run
     from experiments.progress import bar_report
-    from learners.errors import ConfigError
 
-    models = tuple(args.models.split(",")) if args.models is not None else MODELS
-    datasets = tuple(args.datasets.split(",")) if args.datasets is not None else DATASETS
-    bad = [m for m in models if m not in MODELS] + [d for d in datasets if d not in DATASETS]
-    if bad or not models or not datasets:
-        raise ConfigError(
-            f"unknown or empty model/data set name(s): {', '.join(map(repr, bad)) or 'none given'}; "
-            f"models: {', '.join(MODELS)}; data sets: {', '.join(DATASETS)}"
-        )
+    models = C.check_names("--models", args.models, MODELS, MODELS, "model")
+    datasets = C.check_names("--datasets", args.datasets, DATASETS, DATASETS, "data set")
     C.check_int("--seeds", args.seeds, minimum=1, limit="seeds", force=args.force)
     C.check_int("--workers", args.workers, minimum=1, maximum=64)
     markers = ("checkpoints", "metrics.json", "report.md")  # --resume continues from the checkpoints

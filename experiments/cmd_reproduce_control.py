@@ -60,16 +60,10 @@ def _run_folder(args):
 
 
 def _energy_control(args) -> int:
+    from experiments import cli_checks as C
     from experiments.energy_control import SYSTEMS, run
-    from learners.errors import ConfigError
 
-    systems = tuple(args.systems.split(",")) if args.systems is not None else SYSTEMS
-    bad = [s for s in systems if s not in SYSTEMS]
-    if bad:
-        raise ConfigError(
-            f"--systems: unknown system(s) for energy control: {', '.join(map(repr, bad))}; "
-            f"known: {', '.join(SYSTEMS)}"
-        )
+    systems = C.check_names("--systems", args.systems, SYSTEMS, SYSTEMS, "system")
     from experiments.progress import bar_report
 
     with _run_folder(args) as out, bar_report("energy-control", disable=args.no_progress) as (report, _):
@@ -85,15 +79,10 @@ def _energy_control(args) -> int:
 
 
 def _inverse_dynamics_control(args) -> int:
+    from experiments import cli_checks as C
     from experiments.inverse_dynamics_control import VIOLATIONS, run
-    from learners.errors import ConfigError
 
-    variants = tuple(args.violation.split(",")) if args.violation is not None else None
-    bad = [v for v in variants or () if v not in VIOLATIONS]
-    if bad:
-        raise ConfigError(
-            f"--violation: unknown violation(s) {', '.join(map(repr, bad))}; known: {', '.join(VIOLATIONS)}"
-        )
+    variants = C.check_names("--violation", args.violation, VIOLATIONS, None, "violation")
     from experiments.progress import bar_report
 
     with _run_folder(args) as out, bar_report("id-control", disable=args.no_progress) as (report, _):

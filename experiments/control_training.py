@@ -58,12 +58,11 @@ def train_delan(
     inertia, so the network's mass matrix is O(1) whatever the robot's size) taken from the data; a
     passive joint's loss weight is floored at 1e-2 of the largest torque variance. Returns the model
     (:class:`learners.models.actuation.Actuated`, SI units) and the history."""
-    from learners.metrics import PASSIVE_VAR_FLOOR
     from learners.models.actuation import AUTO_TAU_SCALE
-    from learners.training import Trainer, make_config
 
-    cfg = make_config(
+    return _train(
         system,
+        train,
         model="delan-structured",
         seeds=list(seeds),
         epochs=epochs,
@@ -72,21 +71,15 @@ def train_delan(
         lr=lr,
         batch_size=batch_size,
         eps=eps,
-        progress=False,
         activation=activation,
         continuous=None if continuous is None else list(continuous),
-        val_every=0,
         loss=loss,
         friction=["viscous", "coulomb"] if friction else [],
         friction_v_eps=V_EPS,
         friction_sign="tanh3",
         friction_init=math.log1p(math.exp(-6.0)),
         tau_scale=AUTO_TAU_SCALE,
-        tau_var_floor=PASSIVE_VAR_FLOOR,
     )
-    trainer = Trainer(cfg, {k: np.ascontiguousarray(v) for k, v in train.items()})
-    hist = trainer.run()
-    return trainer.model, hist
 
 
 def train_ffnn(
@@ -103,11 +96,9 @@ def train_ffnn(
 ):
     """Train the FF-NN baseline (S seeds stacked; a passive joint's loss weight floored as for
     :func:`train_delan`); returns the StackedModel and the history."""
-    from learners.metrics import PASSIVE_VAR_FLOOR
-    from learners.training import Trainer, make_config
-
-    cfg = make_config(
+    return _train(
         system,
+        train,
         model="ffnn",
         seeds=list(seeds),
         epochs=epochs,
@@ -115,12 +106,19 @@ def train_ffnn(
         depth=depth,
         lr=lr,
         batch_size=batch_size,
-        progress=False,
         continuous=None if continuous is None else list(continuous),
         activation="softplus",
-        val_every=0,
-        tau_var_floor=PASSIVE_VAR_FLOOR,
     )
+
+
+def _train(system: str, train: dict, **config):
+    """Train ``make_config(system, **config)`` on ``train`` silently (no progress, no validation), a
+    passive joint's loss weight floored at :data:`learners.metrics.PASSIVE_VAR_FLOOR`; returns
+    ``(model, history)``."""
+    from learners.metrics import PASSIVE_VAR_FLOOR
+    from learners.training import Trainer, make_config
+
+    cfg = make_config(system, progress=False, val_every=0, tau_var_floor=PASSIVE_VAR_FLOOR, **config)
     trainer = Trainer(cfg, {k: np.ascontiguousarray(v) for k, v in train.items()})
     hist = trainer.run()
     return trainer.model, hist
