@@ -13,8 +13,9 @@ Lagrangian), ``delan-structured-bare``, ``hnn-structured``, ``delan-blackbox``, 
 weights), and ``none`` (a model that returns zeros: the controller's own cost).
 
 The Furuta controller is built on the analytic model (gains, LQR) and then runs its swing-up branch on
-the model under test -- per step one ``inverse`` at three accelerations and one ``energy`` -- on a
-synthetic sample stream away from upright (as ``experiments.energy_control.step_latency``); the FF-NN
+the model under test -- per step one ``sim.protocol.terms_at`` (the affine inverse and the energy at
+one state: one captured kernel call for the Warp-backed models, the batched protocol for the others)
+-- on a synthetic sample stream away from upright (as ``experiments.energy_control.step_latency``); the FF-NN
 has no energy, so the swing-up is not applicable to it. The WAM controller (``make_controller("id")``)
 is fed its own reference with a small offset.
 
@@ -71,6 +72,13 @@ class ZeroModel:
 
     def energy(self, q, qd):
         return np.zeros(len(q)), -np.cos(np.asarray(q)[:, -1])
+
+    def inverse_at(self, q, qd, qdd):  # the single-state methods (sim.protocol): the controller's cost
+        return list(qdd)
+
+    def terms_at(self, q, qd, qd_energy):
+        n = self.n_dof
+        return [[float(i == j) for j in range(n)] for i in range(n)], [0.0] * n, 0.0, -math.cos(q[-1])
 
 
 def learned(name: str, system: str, width: int, seeds: int = 2):

@@ -211,18 +211,25 @@ class WarpImpl(Impl):
 
     def latency(self) -> dict[str, float]:
         """Microseconds per single-state (B = 1) forward and inverse evaluation: the plain
-        methods and the pre-recorded launches (``StructuredModel.recorded``)."""
+        methods and the pre-recorded launches (``StructuredModel.recorded``), reading the weights at
+        each call and, as a controller's frozen copy does, with ``constant_weights``."""
+        from warp_kernels.structured import StructuredModel
+
         wp = self.wp
         n = self.model.n_dof
         q0, qd0, _ = _states(n, 1, 1)
         q, qd, tau = wp.array(q0), wp.array(qd0), wp.zeros((1, 1, n), dtype=wp.float32)
         rec_f, rec_i = self.model.recorded("forward", 1), self.model.recorded("inverse", 1)
+        frozen = StructuredModel(self.model.spec, self.params, "lagrangian", constant_weights=True)
+        const_f, const_i = frozen.recorded("forward", 1), frozen.recorded("inverse", 1)
         out = {}
         for label, fn in (
             ("forward_us", lambda: self.model.forward(q, qd, tau)),
             ("inverse_us", lambda: self.model.inverse(q, qd, tau)),
             ("forward_recorded_us", rec_f.run),
             ("inverse_recorded_us", rec_i.run),
+            ("forward_recorded_constant_us", const_f.run),
+            ("inverse_recorded_constant_us", const_i.run),
         ):
             fn()
             reps = 500

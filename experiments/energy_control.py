@@ -288,8 +288,8 @@ def _summarise(episodes: list[dict]) -> dict:
 
 def step_latency(system, model, n: int = 2000) -> dict:
     """Swing-up controller step latency with ``model`` (µs): the controller is built on the analytic
-    model (gains, LQR) and then runs its swing-up branch -- one batched ``inverse`` and one ``energy``
-    call per step -- on ``model``, fed a synthetic sample stream away from upright. Wall
+    model (gains, LQR) and then runs its swing-up branch -- one ``sim.protocol.terms_at`` per step (one
+    kernel call for the learned models) -- on ``model``, fed a synthetic sample stream away from upright. Wall
     (perf_counter_ns, includes preemption on a shared machine) and on-CPU (thread_time_ns)."""
     from hil_emulator.emulator import default_hardware, make_controller
 

@@ -184,10 +184,11 @@ class SensorLink:
 @dataclass
 class VelocityFilterState:
     """Last estimate ``v [n]`` and the previous sample (``y_prev [n]``, ``t_prev`` ns; None before the
-    first)."""
+    first), as lists of floats (the filter runs in the controller's tick: scalar Python, no numpy
+    per-operation overhead)."""
 
-    v: np.ndarray
-    y_prev: np.ndarray | None = None
+    v: list[float]
+    y_prev: list[float] | None = None
     t_prev: int | None = None
 
 
@@ -198,7 +199,8 @@ class VelocityFilter:
     Ports: ``stamp_ns`` (int), ``y`` ``[n]`` -> ``v`` ``[n]`` (rad/s or m/s). With ``a = 2 / h`` and
     ``h`` the time since the previous sample (from the stamps; the nominal 2 ms when stamps do not
     increase): ``v_k = ((a - w) v_{k-1} + a w (y_k - y_{k-1})) / (a + w)``; first sample: ``v = 0``.
-    Part of a controller (it filters the samples the controller is given).
+    Part of a controller (it filters the samples the controller is given). :meth:`estimate` is the
+    same update on lists of floats (the controllers' path: ~1 us instead of ~10 with numpy at n <= 7).
     """
 
     inputs: ClassVar[tuple[str, ...]] = ("stamp_ns", "y")
@@ -212,21 +214,25 @@ class VelocityFilter:
         self.reset()
 
     def reset(self) -> dict[str, Any]:
-        self.state = VelocityFilterState(np.zeros(self.n))
+        self.state = VelocityFilterState([0.0] * self.n)
         return {"v": np.zeros(self.n)}
 
     def update(self, tick: int, inputs: Ports) -> dict[str, Any]:
+        return {"v": np.array(self.estimate(inputs["stamp_ns"], np.asarray(inputs["y"]).tolist()))}
+
+    def estimate(self, stamp_ns: int, y: list[float]) -> list[float]:
+        """The new estimate ``v`` (a new list) from sample ``y`` (n floats) at ``stamp_ns``."""
         st = self.state
-        y, stamp_ns = inputs["y"], inputs["stamp_ns"]
         if st.y_prev is None:
-            st.y_prev, st.t_prev = y.copy(), stamp_ns
-            return {"v": st.v.copy()}
+            st.y_prev, st.t_prev = list(y), stamp_ns
+            return list(st.v)
         dt_ns = stamp_ns - st.t_prev
         h = (dt_ns if dt_ns > 0 else TICK_NS) * 1e-9
         a = 2.0 / h
-        st.v = ((a - self.omega) * st.v + (a * self.omega) * (y - st.y_prev)) / (a + self.omega)
-        st.y_prev, st.t_prev = y.copy(), stamp_ns
-        return {"v": st.v.copy()}
+        c_v, c_y, den = a - self.omega, a * self.omega, a + self.omega
+        st.v = [(c_v * v + c_y * (yi - yp)) / den for v, yi, yp in zip(st.v, y, st.y_prev, strict=True)]
+        st.y_prev, st.t_prev = list(y), stamp_ns
+        return list(st.v)
 
 
 # ---------------------------------------------------------------------------------------------- actuator
@@ -290,10 +296,11 @@ class MotorLaw:
             out[j] = gu * float(u_eff[i]) - gv * qd[j]
         return out
 
-    def invert(self, tau: np.ndarray, qd: np.ndarray) -> np.ndarray:
-        """Command ``u [m]`` that produces ``tau [n]`` on the actuated joints at velocity ``qd [n]``."""
-        idx = list(self.joints)
-        return (tau[idx] + self.g_v * qd[idx]) / self.g_u
+    def invert(self, tau, qd) -> np.ndarray:
+        """Command ``u [m]`` that produces ``tau [n]`` on the actuated joints at velocity ``qd [n]``
+        (arrays or sequences of floats)."""
+        gu, gv = self.g_u, self.g_v
+        return np.array([(float(tau[j]) + gv * float(qd[j])) / gu for j in self.joints])
 
 
 @dataclass

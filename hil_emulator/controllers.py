@@ -20,7 +20,7 @@ import scipy.linalg
 
 from hil_emulator.blocks import MotorLaw, VelocityFilter
 from hil_emulator.errors import EnergyNotAvailableError, HilConfigError
-from hil_emulator.mcap_io import TICK_NS
+from sim.protocol import inverse_at, terms_at
 
 WAM_KP = (200.0, 300.0, 100.0, 100.0)  # N m / rad (paper / IAS WAM setup)
 WAM_KD = (7.0, 15.0, 5.0, 2.5)  # N m s / rad
@@ -44,11 +44,12 @@ def wrap(a: float) -> float:
 # ---------------------------------------------------------------------------------------------- reference
 
 
-@dataclass
+@dataclass(frozen=True)
 class CosineReference:
     """``q_j(t) = c_j + A_j cos(phi_j(t))``, ``phi_j = 2 pi (f_j t + chirp_j t² / 2)`` (a small chirp).
 
     Returns position, velocity and acceleration ``[n]`` each; starts at rest at ``c + A``.
+    :meth:`at` gives the same as lists of floats (scalar Python: the controller's tick).
     """
 
     center: np.ndarray
@@ -56,14 +57,27 @@ class CosineReference:
     freq_hz: np.ndarray
     chirp_hz_per_s: np.ndarray
 
+    def __post_init__(self) -> None:
+        cols = (self.center, self.amplitude, self.freq_hz, self.chirp_hz_per_s)
+        joints = list(zip(*(np.asarray(c, dtype=np.float64).tolist() for c in cols), strict=True))
+        object.__setattr__(self, "_joints", joints)
+
     def __call__(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        f, c = np.asarray(self.freq_hz), np.asarray(self.chirp_hz_per_s)
-        phi = 2.0 * math.pi * (f * t + 0.5 * c * t * t)
-        dphi = 2.0 * math.pi * (f + c * t)
-        ddphi = 2.0 * math.pi * c
-        cos, sin = np.cos(phi), np.sin(phi)
-        a = np.asarray(self.amplitude)
-        return (np.asarray(self.center) + a * cos, -a * sin * dphi, -a * (cos * dphi * dphi + sin * ddphi))
+        q, qd, qdd = self.at(float(t))
+        return np.array(q), np.array(qd), np.array(qdd)
+
+    def at(self, t: float) -> tuple[list[float], list[float], list[float]]:
+        """Position, velocity and acceleration (n floats each) at ``t`` (s)."""
+        two_pi = 2.0 * math.pi
+        q, qd, qdd = [], [], []
+        for c, a, f, ch in self._joints:
+            phi = two_pi * (f * t + 0.5 * ch * t * t)
+            dphi = two_pi * (f + ch * t)
+            cos, sin = math.cos(phi), math.sin(phi)
+            q.append(c + a * cos)
+            qd.append(-a * sin * dphi)
+            qdd.append(-a * (cos * dphi * dphi + sin * (two_pi * ch)))
+        return q, qd, qdd
 
 
 def wam_reference() -> CosineReference:
@@ -101,6 +115,7 @@ class InverseDynamicsController:
         self.reference = reference if reference is not None else wam_reference()
         self.kp = np.broadcast_to(np.asarray(kp, dtype=np.float64), (self.n,)).copy()
         self.kd = np.broadcast_to(np.asarray(kd, dtype=np.float64), (self.n,)).copy()
+        self._kp, self._kd = self.kp.tolist(), self.kd.tolist()
         self.filter_omega = filter_omega
         self.filter = VelocityFilter(self.n, filter_omega)
         self.reset()
@@ -112,11 +127,15 @@ class InverseDynamicsController:
     def step(self, stamp_ns: int, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         if self.t0 is None:
             self.t0 = stamp_ns
-        qd_hat = self.filter.update(stamp_ns // TICK_NS, {"stamp_ns": stamp_ns, "y": q})["v"]
-        qr, qdr, qddr = self.reference((stamp_ns - self.t0) * 1e-9)
-        ff = self.model.inverse(qr[None], qdr[None], qddr[None])[0]
-        tau = self.kp * (qr - q) + self.kd * (qdr - qd_hat) + ff
-        return self.motor.invert(tau, qd_hat), tau
+        y = np.asarray(q).tolist()  # scalar Python per tick (numpy costs ~1 us a call at n = 4)
+        qd_hat = self.filter.estimate(stamp_ns, y)
+        qr, qdr, qddr = self.reference.at((stamp_ns - self.t0) * 1e-9)
+        ff = inverse_at(self.model, qr, qdr, qddr)
+        tau = [
+            kp * (r - x) + kd * (dr - dx) + f
+            for kp, kd, r, x, dr, dx, f in zip(self._kp, self._kd, qr, y, qdr, qd_hat, ff, strict=True)
+        ]
+        return self.motor.invert(tau, qd_hat), np.array(tau)
 
 
 # ---------------------------------------------------------------------------------------------- swing-up
@@ -178,7 +197,8 @@ class EnergySwingUpController:
     ``a = -a_max sat(k_E (E_ref - E) / E_ref) sgn(H10 qd_p) - kp q_a - kd qd_a`` (sgn(0) = +1 kicks
     the pendulum off rest), realised exactly through the model:
     ``qdd_p = -(H10 a + b1) / H11``, ``tau_a = H00 a + H01 qdd_p + b0``, with ``b = inverse(q, qd, 0)``
-    and ``H e_j = inverse(q, qd, e_j) - b`` from one batched ``inverse`` call (2 model calls per step).
+    and ``H e_j = inverse(q, qd, e_j) - b`` from one model evaluation per step
+    (:func:`sim.protocol.terms_at`: one kernel call for the learned models).
     Near upright it switches to LQR on the model's linearisation there (``forward`` by central
     differences, continuous ARE): ``tau_a = -K [q_a, wrap(q_p - pi), qd_a, qd_p]``.
     ``u = motor.invert(tau, qd_hat)`` (the nominal motor law, V).
@@ -219,7 +239,6 @@ class EnergySwingUpController:
             )
         self.v_down, self.e_ref = float(v[0]), float(v[1] - v[0])
         self.K = self._lqr()
-        self._basis = np.array([[0.0, 0.0], [1.0, 0.0], [0.0, 1.0]])
         self.reset()
 
     @property
@@ -264,14 +283,15 @@ class EnergySwingUpController:
 
     def energy(self, q: np.ndarray, qd: np.ndarray) -> float:
         """Pendulum energy above hanging (J), from the model, with the actuated joint at rest."""
-        t, v = self.model.energy(q[None], np.array([[0.0, qd[1]]]))
-        return float(t[0] + v[0]) - self.v_down
+        _, _, t, v = terms_at(self.model, list(map(float, q)), list(map(float, qd)), [0.0, float(qd[1])])
+        return t + v - self.v_down
 
     def step(self, stamp_ns: int, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         g = self.gains
-        qd = self.filter.update(stamp_ns // TICK_NS, {"stamp_ns": stamp_ns, "y": q})["v"]
-        qa, qp = q.tolist()
-        va, vp = qd.tolist()
+        y = np.asarray(q).tolist()
+        qd = self.filter.estimate(stamp_ns, y)
+        qa, qp = y
+        va, vp = qd
         err = wrap(qp - math.pi)
         if self.balancing and abs(err) > g.release:
             self.balancing = False
@@ -282,14 +302,9 @@ class EnergySwingUpController:
         if self.balancing:
             k = self.K_list
             tau_a = -(k[0] * qa + k[1] * err + k[2] * va + k[3] * vp)
-        else:  # scalar Python around the three model calls (numpy per-op overhead dominates at n = 2)
-            # one batched inverse call gives b = inverse(q, qd, 0) and the columns of H (affine in qdd)
-            (b0, b1), (c00, c10), (c01, c11) = self.model.inverse(
-                np.repeat(q[None], 3, 0), np.repeat(qd[None], 3, 0), self._basis
-            ).tolist()
-            h00, h10, h01, h11 = c00 - b0, c10 - b1, c01 - b0, c11 - b1
-            t, v = self.model.energy(q[None], np.array([[0.0, vp]]))
-            energy = float(t[0]) + float(v[0]) - self.v_down
+        else:  # one model evaluation: the affine inverse tau = A qdd + b and the pendulum's energy
+            ((h00, h01), (h10, h11)), (b0, b1), t, v = terms_at(self.model, y, qd, [0.0, vp])
+            energy = t + v - self.v_down
             e = ((1.0 + g.energy_margin) * self.e_ref - energy) / self.e_ref
             s = 1.0 if h10 * vp >= 0.0 else -1.0
             a = -g.a_max * max(-1.0, min(1.0, g.k_energy * e)) * s - g.kp_pos * qa - g.kd_pos * va

@@ -35,3 +35,49 @@ class DynamicsModel(Protocol):
     def inverse(self, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray) -> np.ndarray: ...
 
     def energy(self, q: np.ndarray, qd: np.ndarray) -> tuple[np.ndarray, np.ndarray]: ...
+
+
+# ---------------------------------------------------------------------------------------------- one state
+# A controller evaluates its model at one state per 2 ms tick, where numpy's per-call overhead (~1 us a
+# call at n <= 7) and batch bookkeeping would dominate. A model may offer these two single-state
+# methods on lists of floats (the Warp-backed learned models do: one captured kernel call each); the
+# functions below use them where they exist and compose the batched protocol otherwise.
+
+
+def inverse_at(model: DynamicsModel, q: list[float], qd: list[float], qdd: list[float]) -> list[float]:
+    """``tau`` (n floats) at one state (n floats each): ``model.inverse_at`` if the model has it, else
+    :func:`batched_inverse_at`."""
+    fast = getattr(model, "inverse_at", None)
+    return batched_inverse_at(model, q, qd, qdd) if fast is None else fast(q, qd, qdd)
+
+
+def batched_inverse_at(
+    model: DynamicsModel, q: list[float], qd: list[float], qdd: list[float]
+) -> list[float]:
+    """``tau`` at one state by the model's batched ``inverse`` (B = 1)."""
+    return model.inverse(np.array([q]), np.array([qd]), np.array([qdd]))[0].tolist()
+
+
+def terms_at(
+    model: DynamicsModel, q: list[float], qd: list[float], qd_energy: list[float]
+) -> tuple[list[list[float]], list[float], float, float]:
+    """``(A, b, T, V)`` at one state: the inverse model's affine form ``inverse(q, qd, qdd) = A qdd + b``
+    (``A [n][n]``: H for a model without an actuator map; ``b = inverse(q, qd, 0)``) and the energy
+    ``T(q, qd_energy)``, ``V(q)`` (J). ``model.terms_at`` if the model has it (one evaluation), else
+    :func:`batched_terms_at`."""
+    fast = getattr(model, "terms_at", None)
+    return batched_terms_at(model, q, qd, qd_energy) if fast is None else fast(q, qd, qd_energy)
+
+
+def batched_terms_at(
+    model: DynamicsModel, q: list[float], qd: list[float], qd_energy: list[float]
+) -> tuple[list[list[float]], list[float], float, float]:
+    """:func:`terms_at` by the batched protocol: one ``inverse`` at the n + 1 accelerations
+    0, e_1 .. e_n (A's columns are the differences) and one ``energy``."""
+    n = len(q)
+    acc = np.vstack([np.zeros(n), np.eye(n)])
+    rows = model.inverse(np.repeat([q], n + 1, 0), np.repeat([qd], n + 1, 0), acc).tolist()
+    b = rows[0]
+    a = [[rows[1 + j][i] - b[i] for j in range(n)] for i in range(n)]
+    t, v = model.energy(np.array([q]), np.array([qd_energy]))
+    return a, b, float(t[0]), float(v[0])

@@ -23,7 +23,7 @@ WARP_MODULES = {
     "warp_kernels.kernels": 27.8,
     "warp_kernels.network_bwd_kernels": 21.9,
     "warp_kernels.tree_dynamics": 18.5,
-    "warp_kernels.row_kernels": 16.1,
+    "warp_kernels.row_kernels": 18.0,
     "warp_kernels.lane_dynamics": 14.3,
     "newton._src.solvers.featherstone.kernels": 13.7,
     "warp_kernels.network_kernels": 11.2,

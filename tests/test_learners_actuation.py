@@ -32,6 +32,7 @@ STRIBECK_RTOL = 2e-2  # relative error of recovered Stribeck coefficients (measu
 RECOVERY_STEPS = 400  # full-batch Adam steps of the viscous + Coulomb fit
 STRIBECK_STEPS = 800  # ... of the Stribeck fit (a narrow valley between Coulomb and stiction)
 ROUNDTRIP_TOL = 0.0  # state_dict round trip is exact
+FLOAT_LAW_RTOL = 1e-15  # the friction law on floats (math) vs numpy (its own tanh / exp): ulps
 ENERGY_TOL = 1e-8  # energy drift of the frictionless inner model over the rollout (measured ~1e-10)
 ROLLOUT_STEPS, ROLLOUT_DT = 25, 0.02  # unforced rollouts (s)
 SEEDS = [0, 1]
@@ -471,6 +472,17 @@ def test_friction_law_in_numpy_equals_the_torch_module(shape):
     co = {k: v.detach().numpy()[:, None, :] for k, v in fr.coefficients().items()}
     want = fr(qd).detach().numpy()
     np.testing.assert_allclose(friction_force(qd.numpy(), co, 0.05, shape), want, rtol=0, atol=SIGN_TOL)
+
+
+@pytest.mark.parametrize("shape", SMOOTH_SIGNS)
+def test_friction_law_on_floats_equals_numpy(shape):
+    """A controller's tick evaluates the one law joint by joint on Python floats (math, no numpy)."""
+    qd = np.array([-0.3, -0.01, 0.0, 0.004, 0.5])
+    co = {"viscous": 0.2, "coulomb": 0.1, "stiction": 0.05, "stribeck_velocity": 0.08}
+    want = friction_force(qd, {k: np.full(5, v) for k, v in co.items()}, 0.02, shape)
+    got = [friction_force(float(v), co, 0.02, shape) for v in qd]
+    assert all(isinstance(f, float) for f in got)
+    np.testing.assert_allclose(got, want, rtol=FLOAT_LAW_RTOL, atol=0)
 
 
 def test_coulomb_friction_takes_the_configured_sign():

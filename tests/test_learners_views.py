@@ -15,7 +15,7 @@ from learners.models.base import SeedDynamics, StackedDynamics
 from learners.models.views import MAX_CAPTURED_STATES, FeedForwardDynamics, NumpyMLP, WarpDynamics, features
 from learners.nets import FeatureTransform
 from learners.registry import build_model
-from sim.protocol import DynamicsModel
+from sim.protocol import DynamicsModel, inverse_at, terms_at
 
 VIEW_RTOL = 1e-12  # float64 view vs float64 torch model, relative to max(1, |reference|)
 SEEDS = [3, 5, 7]
@@ -99,9 +99,10 @@ def test_all_seeds_view_equals_the_torch_model(name):
 
 
 @pytest.mark.parametrize("name", ["delan-structured", "hnn-structured", "delan-actuated"])
-def test_inverse_at_one_state_and_several_accelerations(name):
-    """The energy swing-up's call: one (q, qd) repeated with the unit accelerations (one evaluation,
-    the inverse being affine in qdd), then the energy at the same q and another qd (no evaluation)."""
+def test_batched_inverse_at_one_state_and_several_accelerations(name):
+    """sim.protocol.batched_terms_at's calls: one (q, qd) repeated with the unit accelerations (one
+    evaluation, the inverse being affine in qdd), then the energy at the same q and another qd (no
+    evaluation)."""
     model = _model(name)
     view, ref = model.dynamics(0), SeedDynamics(model, 0)
     q, qd, _ = _states(b=1, seed=2)
@@ -109,6 +110,43 @@ def test_inverse_at_one_state_and_several_accelerations(name):
     _close(view.inverse(qq, vv, basis), ref.inverse(qq, vv, basis))
     other = np.array([[0.0, qd[0, 1]]])
     _close(view.energy(q, other), ref.energy(q, other))
+    _close(view.mass_matrix(q), ref.mass_matrix(q))
+
+
+@pytest.mark.parametrize("name", FAST)
+def test_single_state_calls_equal_the_torch_model(name):
+    """The controllers' one-state calls (sim.protocol.inverse_at / terms_at: the view's own captured
+    call where it has one, the batched protocol otherwise) equal the torch model: tau, the affine
+    inverse's A and b, and T, V at another velocity."""
+    model = _model(name)
+    view, ref = model.dynamics(0), SeedDynamics(model, 0)
+    q, qd, x = _states(b=1, seed=6)
+    if name == "hnn-blackbox":  # qd in the untrained H's range (as above)
+        qs, ps = (torch.as_tensor(y)[None].expand(len(SEEDS), -1, -1) for y in (q, 0.1 * qd))
+        qd = model.velocity(qs, ps)[1].detach().numpy()[:1]
+    ql, vl, xl = (y[0].tolist() for y in (q, qd, x))
+    _close(inverse_at(view, ql, vl, xl), ref.inverse(q, qd, x)[0])
+    other = [0.5 * vl[0], -vl[1]]
+    if name == "ffnn":
+        with pytest.raises(EnergyNotAvailableError):
+            terms_at(view, ql, vl, other)
+        return
+    a, b, t, v = terms_at(view, ql, vl, other)
+    b_ref = ref.inverse(q, qd, np.zeros((1, N_DOF)))[0]
+    cols = [ref.inverse(q, qd, np.eye(N_DOF)[j : j + 1])[0] - b_ref for j in range(N_DOF)]
+    _close(b, b_ref)
+    _close(a, np.stack(cols, axis=1))
+    _close((np.array([t]), np.array([v])), ref.energy(q, np.array([other])))
+
+
+def test_single_state_call_invalidates_the_last_evaluation():
+    """A batched call's q-only results are reused at the same q; a single-state call in between
+    overwrites the buffers, so the next call at that q evaluates again."""
+    model = _model("delan-structured")
+    view, ref = model.dynamics(0), SeedDynamics(model, 0)
+    q, qd, x = _states(b=1, seed=7)
+    view.inverse(q, qd, x)
+    inverse_at(view, (q[0] + 0.3).tolist(), qd[0].tolist(), x[0].tolist())
     _close(view.mass_matrix(q), ref.mass_matrix(q))
 
 

@@ -605,6 +605,27 @@ def test_recorded_control_sees_in_place_weight_updates() -> None:
     assert torch.equal(_T(outs[4]), _T(call.tau_out))
 
 
+@pytest.mark.parametrize("kind", ["lagrangian", "hamiltonian"])
+def test_constant_weights_call_equals_the_default_one(kind: str) -> None:
+    """With constant_weights the single-state kernels transpose the weights once, not per call: the
+    same outputs, bit for bit, and in-place updates are (as promised) not seen."""
+    spec = _spec(2, "softplus", width=32)
+    params = {k: _W(v) for k, v in init_params(spec, [3, 4], torch.float64).items()}
+    live, frozen = (StructuredModel(spec, params, kind, constant_weights=c) for c in (False, True))
+    calls = [m.recorded_control(1, seed=1) for m in (live, frozen)]
+    vals = [*_states(1, 1, 2, seed=26), _states(1, 1, 2, seed=27)[0]]
+    for call in calls:
+        for buf, val in zip((call.q, call.qd, call.qdd, call.tau), vals, strict=True):
+            wp.copy(buf, _W(val))
+        call.run()
+    for a, b in zip(*(c.outputs for c in calls), strict=True):
+        assert torch.equal(_T(a), _T(b))
+    before = _T(calls[1].tau_out).clone()
+    params["trunk_w1"].assign(params["trunk_w1"].numpy() * 1.5)
+    calls[1].run()
+    assert torch.equal(_T(calls[1].tau_out), before)
+
+
 def test_control_refuses_bad_outputs_and_seeds() -> None:
     _, wm = _pair(_spec(2, "softplus", width=32), "lagrangian")
     q = _W(torch.zeros(2, 1, 2, dtype=torch.float64))

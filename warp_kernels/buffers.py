@@ -55,10 +55,11 @@ class Workspace:
 @dataclass
 class RowWorkspace:
     """Lane-vector weight views and per-state scratch of the single-state path (``row_kernels``):
-    per network the (w1, wh) lane views and the head rows / tangents; the shared layer scratch; the
+    per network (w0^T, b0, w1^T, b1, wh): the transposed hidden weights ``[S, in, out / 16]`` (filled
+    at each call), the biases' and the head's lane views; the head rows / tangents; the layer scratch; the
     dynamics workspace; and outputs / a zero input for calls that need only part of the results."""
 
-    views: dict[str, tuple[wp.array, wp.array]]
+    views: dict[str, tuple[wp.array, ...]]
     scratch: list[wp.array]
     heads: dict[str, tuple[wp.array, wp.array]]
     ld: wp.array
@@ -66,13 +67,15 @@ class RowWorkspace:
     vec: wp.array
     zeros: wp.array
     outs: list[wp.array]
+    transposed: bool = False  # the transposed weights have been filled (once, for constant weights)
 
 
 @dataclass
 class ControlCall:
     """Every quantity a controller needs at fixed states, captured (``StructuredModel.recorded_control``).
 
-    Inputs ``q, qd, qdd, tau [S, B, n]`` (S = 1 for one chosen seed). Outputs, in (q, qd)
+    Inputs ``q, qd, qdd, tau [S, B, n]`` (S = 1 for one chosen seed), views of one contiguous
+    ``inputs [4, S, B, n]`` (so one write can fill several). Outputs, in (q, qd)
     coordinates for both kinds: ``qdd_out`` the forward model at ``tau``; ``hqdd, c, g`` and their sum
     ``tau_out`` the inverse model at ``qdd``; ``h [S, B, n, n]`` the mass matrix H; ``t, v [S, B]`` the
     kinetic energy at ``qd`` and the potential (J). Write the inputs, ``run()``, read the outputs."""
@@ -90,6 +93,7 @@ class ControlCall:
     t: wp.array
     v: wp.array
     graph: Any
+    inputs: wp.array  # [4, S, B, n]: q, qd, qdd, tau
 
     @property
     def outputs(self) -> list[wp.array]:

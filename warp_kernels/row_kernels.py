@@ -6,11 +6,11 @@ thread (``row_control_kernel``, also the single-state path of the forward and in
 
 The lane-block kernels (:mod:`warp_kernels.network_kernels`) put 16 *states* in each lane vector,
 so one state costs as much as sixteen. Here one thread evaluates one state, and the lanes run along
-a layer instead: the weights of a layer whose input width is a multiple of 16 are read as
-``[S, out, in / 16]`` lane vectors (a zero-copy view of the ``[S, out, in]`` parameter), each output
-row is a lane-vector dot product with the input, and 16 rows form the lane vector that the
-activation and the tangents ``act'(z) W jx`` are computed on. The first layer (n_in inputs) runs
-scalar. Per-state scratch: features ``x [S, B, n_in]``, ``jx [S, B, n, n_in]``; hidden layers
+a layer's outputs instead: ``row_weights_kernel`` transposes the two hidden layers' weights to
+``[S, in, out]``, read as ``[S, in, out / 16]`` lane vectors, so row group g of ``W x`` is a sum of
+broadcast multiply-adds ``x_i * W^T[i, g]`` over the inputs (no horizontal sums: ~3x faster than
+dot products of the rows), for the value and each tangent ``act'(z) W jx``. The identity head (a few
+rows) takes lane-vector dot products of its rows (a zero-copy view). Per-state scratch: features ``x [S, B, n_in]``, ``jx [S, B, n, n_in]``; hidden layers
 ``h [S, B, G]``, ``jh [S, B, n, G]`` lane vectors (``G = width / 16``). The head rows and their
 tangents are written in the layout of ``unpack_blk_kernel`` (with the cached ``L_ii`` and sigmoid
 rows), then ``_control_state`` runs on them. Forward only.
@@ -190,36 +190,65 @@ def _row_features(
 def _row_layer_narrow(
     s: int,
     b: int,
-    w_in: wp.array3d(dtype=Any),
-    b_in: wp.array2d(dtype=Any),
+    wt_blk_in: wp.array3d(dtype=Any),
+    b_blk_in: wp.array2d(dtype=Any),
     x_ws: wp.array3d(dtype=Any),
     jx_ws: wp.array4d(dtype=Any),
     act: int,
     h_blk_out: wp.array3d(dtype=Any),
     jh_blk_out: wp.array4d(dtype=Any),
 ):
-    """A layer with few inputs (the first): row group g of h = act(W x + b) [S, B, G] and of
-    jh = act'(z) W jx [S, B, n, G] from scalar inputs; rows past the end repeat the last row."""
-    rows = w_in.shape[1]
+    """A layer with few (scalar) inputs, the first: row group g of h = act(W x + b) [S, B, G] and of
+    jh = act'(z) W jx [S, B, n, G], as lane-vector multiply-adds over the columns of the transposed
+    weights ``wt [S, in, G]`` (no horizontal sums)."""
     n = jx_ws.shape[2]
     for g in range(h_blk_out.shape[2]):
-        z = h_blk_out[s, b, g]
-        for lane in range(wp.static(LANES)):
-            o = wp.min(g * LANES + lane, rows - 1)
-            acc = b_in[s, o]
-            for i in range(w_in.shape[2]):
-                acc = acc + w_in[s, o, i] * x_ws[s, b, i]
-            z[lane] = acc
+        z = b_blk_in[s, g]
+        for i in range(wt_blk_in.shape[1]):
+            z = z + x_ws[s, b, i] * wt_blk_in[s, i, g]
         h, da = _act_slope_vec(z, act)
         h_blk_out[s, b, g] = h
         for k in range(n):
-            jz = z
-            for lane in range(wp.static(LANES)):
-                o = wp.min(g * LANES + lane, rows - 1)
-                acc = w_in.dtype(0.0)
-                for i in range(w_in.shape[2]):
-                    acc = acc + w_in[s, o, i] * jx_ws[s, b, k, i]
-                jz[lane] = acc
+            jz = jx_ws[s, b, k, 0] * wt_blk_in[s, 0, g]
+            for i in range(1, wt_blk_in.shape[1]):
+                jz = jz + jx_ws[s, b, k, i] * wt_blk_in[s, i, g]
+            jh_blk_out[s, b, k, g] = wp.cw_mul(da, jz)
+
+
+@wp.func
+def _row_matvec(s: int, wt_blk_in: wp.array3d(dtype=Any), x_blk_in: wp.array(dtype=Any), g: int, z: Any):
+    """z + row group g of W x, x given as lane vectors: per input lane a broadcast multiply-add of the
+    transposed weights' column block ``wt[s, i, g]``."""
+    acc = z
+    for j in range(x_blk_in.shape[0]):
+        xj = x_blk_in[j]
+        for lane in range(wp.static(LANES)):
+            acc = acc + xj[lane] * wt_blk_in[s, j * wp.static(LANES) + lane, g]
+    return acc
+
+
+@wp.func
+def _row_layer_wide(
+    s: int,
+    b: int,
+    wt_blk_in: wp.array3d(dtype=Any),
+    b_blk_in: wp.array2d(dtype=Any),
+    x_blk_in: wp.array3d(dtype=Any),
+    jx_blk_in: wp.array4d(dtype=Any),
+    act: int,
+    h_blk_out: wp.array3d(dtype=Any),
+    jh_blk_out: wp.array4d(dtype=Any),
+):
+    """A layer whose input width is a multiple of 16: row group g of h = act(W x + b) and
+    jh = act'(z) W jx from the transposed weights ``wt [S, in, G]`` (_row_matvec)."""
+    n = jx_blk_in.shape[2]
+    for g in range(h_blk_out.shape[2]):
+        z = _row_matvec(s, wt_blk_in, x_blk_in[s, b], g, b_blk_in[s, g])
+        h, da = _act_slope_vec(z, act)
+        h_blk_out[s, b, g] = h
+        zero = z - z
+        for k in range(n):
+            jz = _row_matvec(s, wt_blk_in, jx_blk_in[s, b, k], g, zero)
             jh_blk_out[s, b, k, g] = wp.cw_mul(da, jz)
 
 
@@ -235,39 +264,6 @@ def _row_dot(
     for j in range(1, w_blk_in.shape[2]):
         acc = acc + wp.dot(w_blk_in[s, o, j], x_blk_in[j])
     return acc
-
-
-@wp.func
-def _row_layer_wide(
-    s: int,
-    b: int,
-    w_blk_in: wp.array3d(dtype=Any),
-    b_in: wp.array2d(dtype=Any),
-    x_blk_in: wp.array3d(dtype=Any),
-    jx_blk_in: wp.array4d(dtype=Any),
-    ones_blk_in: wp.array(dtype=Any),
-    act: int,
-    h_blk_out: wp.array3d(dtype=Any),
-    jh_blk_out: wp.array4d(dtype=Any),
-):
-    """A layer whose input width is a multiple of 16: row group g of h = act(W x + b) and
-    jh = act'(z) W jx, each row a dot product of lane vectors (W read as [S, out, in / 16])."""
-    rows = w_blk_in.shape[1]
-    n = jx_blk_in.shape[2]
-    one = ones_blk_in[0]
-    for g in range(h_blk_out.shape[2]):
-        z = one
-        for lane in range(wp.static(LANES)):
-            o = wp.min(g * LANES + lane, rows - 1)
-            z[lane] = b_in[s, o] + _row_dot(s, o, w_blk_in, x_blk_in[s, b])
-        h, da = _act_slope_vec(z, act)
-        h_blk_out[s, b, g] = h
-        for k in range(n):
-            jz = one
-            for lane in range(wp.static(LANES)):
-                o = wp.min(g * LANES + lane, rows - 1)
-                jz[lane] = _row_dot(s, o, w_blk_in, jx_blk_in[s, b, k])
-            jh_blk_out[s, b, k, g] = wp.cw_mul(da, jz)
 
 
 @wp.func
@@ -294,14 +290,13 @@ def _row_network(
     b: int,
     q_in: wp.array3d(dtype=Any),
     sincos_in: wp.array(dtype=wp.int32),
-    ones_blk_in: wp.array(dtype=Any),
     hyper_in: wp.array(dtype=Any),
     n_diag: int,
     act: int,
-    w0_in: wp.array3d(dtype=Any),
-    b0_in: wp.array2d(dtype=Any),
-    w1_blk_in: wp.array3d(dtype=Any),
-    b1_in: wp.array2d(dtype=Any),
+    w0t_blk_in: wp.array3d(dtype=Any),
+    b0_blk_in: wp.array2d(dtype=Any),
+    w1t_blk_in: wp.array3d(dtype=Any),
+    b1_blk_in: wp.array2d(dtype=Any),
     wh_blk_in: wp.array3d(dtype=Any),
     bh_in: wp.array2d(dtype=Any),
     x_ws: wp.array3d(dtype=Any),
@@ -316,10 +311,8 @@ def _row_network(
     """Features, two hidden layers and the identity head of state (s, b); head rows as
     unpack_blk_kernel writes them (n_diag cached L_ii and sigmoid rows after the head)."""
     _row_features(s, b, q_in, sincos_in, x_ws, jx_ws)
-    _row_layer_narrow(s, b, w0_in, b0_in, x_ws, jx_ws, act, h0_blk_ws, jh0_blk_ws)
-    _row_layer_wide(
-        s, b, w1_blk_in, b1_in, h0_blk_ws, jh0_blk_ws, ones_blk_in, act, h1_blk_ws, jh1_blk_ws
-    )  # fmt: skip
+    _row_layer_narrow(s, b, w0t_blk_in, b0_blk_in, x_ws, jx_ws, act, h0_blk_ws, jh0_blk_ws)
+    _row_layer_wide(s, b, w1t_blk_in, b1_blk_in, h0_blk_ws, jh0_blk_ws, act, h1_blk_ws, jh1_blk_ws)
     _row_head(s, b, wh_blk_in, bh_in, h1_blk_ws, jh1_blk_ws, head_out, jhead_out)
     rows = jhead_out.shape[3]
     alpha = hyper_in[0]
@@ -334,19 +327,18 @@ def row_control_kernel(
     kind: int,
     two_nets: int,
     sincos_in: wp.array(dtype=wp.int32),
-    ones_blk_in: wp.array(dtype=Any),
     hyper_in: wp.array(dtype=Any),
     act: int,
-    lw0_in: wp.array3d(dtype=Any),
-    lb0_in: wp.array2d(dtype=Any),
-    lw1_blk_in: wp.array3d(dtype=Any),
-    lb1_in: wp.array2d(dtype=Any),
+    lw0t_blk_in: wp.array3d(dtype=Any),
+    lb0_blk_in: wp.array2d(dtype=Any),
+    lw1t_blk_in: wp.array3d(dtype=Any),
+    lb1_blk_in: wp.array2d(dtype=Any),
     lwh_blk_in: wp.array3d(dtype=Any),
     lbh_in: wp.array2d(dtype=Any),
-    vw0_in: wp.array3d(dtype=Any),
-    vb0_in: wp.array2d(dtype=Any),
-    vw1_blk_in: wp.array3d(dtype=Any),
-    vb1_in: wp.array2d(dtype=Any),
+    vw0t_blk_in: wp.array3d(dtype=Any),
+    vb0_blk_in: wp.array2d(dtype=Any),
+    vw1t_blk_in: wp.array3d(dtype=Any),
+    vb1_blk_in: wp.array2d(dtype=Any),
     vwh_blk_in: wp.array3d(dtype=Any),
     vbh_in: wp.array2d(dtype=Any),
     v_row: int,
@@ -384,12 +376,12 @@ def row_control_kernel(
     s, b = wp.tid()
     n = q_in.shape[2]
     _row_network(
-        s, b, q_in, sincos_in, ones_blk_in, hyper_in, n, act, lw0_in, lb0_in, lw1_blk_in, lb1_in,
+        s, b, q_in, sincos_in, hyper_in, n, act, lw0t_blk_in, lb0_blk_in, lw1t_blk_in, lb1_blk_in,
         lwh_blk_in, lbh_in, x_ws, jx_ws, h0_blk_ws, jh0_blk_ws, h1_blk_ws, jh1_blk_ws, lhead_ws, ljhead_ws,
     )  # fmt: skip
     if two_nets != 0:
         _row_network(
-            s, b, q_in, sincos_in, ones_blk_in, hyper_in, 0, act, vw0_in, vb0_in, vw1_blk_in, vb1_in,
+            s, b, q_in, sincos_in, hyper_in, 0, act, vw0t_blk_in, vb0_blk_in, vw1t_blk_in, vb1_blk_in,
             vwh_blk_in, vbh_in, x_ws, jx_ws, h0_blk_ws, jh0_blk_ws, h1_blk_ws, jh1_blk_ws, vhead_ws,
             vjhead_ws,
         )  # fmt: skip
@@ -399,4 +391,22 @@ def row_control_kernel(
     )  # fmt: skip
 
 
-OVERLOADS = make_overloads((control_kernel, row_control_kernel))
+@wp.kernel
+def row_weights_kernel(
+    w0_in: wp.array3d(dtype=Any),
+    w1_in: wp.array3d(dtype=Any),
+    w0t_out: wp.array3d(dtype=Any),
+    w1t_out: wp.array3d(dtype=Any),
+):
+    """The two hidden layers' weights ``[S, out, in]`` transposed to ``[S, in, out]`` (the
+    single-state kernels read them as ``[S, in, out / 16]`` lane vectors); thread (s, i) writes input
+    column i of both (w0's only while i < its input count)."""
+    s, i = wp.tid()
+    for o in range(w1_in.shape[1]):
+        w1t_out[s, i, o] = w1_in[s, o, i]
+    if i < w0t_out.shape[1]:
+        for o in range(w0_in.shape[1]):
+            w0t_out[s, i, o] = w0_in[s, o, i]
+
+
+OVERLOADS = make_overloads((control_kernel, row_control_kernel, row_weights_kernel))

@@ -57,6 +57,9 @@ class StructuredModel:
     params: {name: wp.array [S, ...]} for every name of ``param_names(spec)`` (same dtype/device).
     grads: optional {name: wp.array} of the same shapes; the VJP methods accumulate into them
     (allocated as zeros when omitted; ``zero_grads()`` resets them).
+    constant_weights: the caller promises never to change ``params`` (a controller's own frozen copy):
+    the single-state kernels' transposed weights are then made once per workspace instead of at
+    every call (~12 us per 64 x 64 layer); with the default False, in-place updates are seen.
     """
 
     # Depth-2 shared-trunk DeLaN with at most this many states per seed: the inverse model's
@@ -76,10 +79,11 @@ class StructuredModel:
         params: Mapping[str, wp.array],
         kind: str = "lagrangian",
         grads: Mapping[str, wp.array] | None = None,
+        constant_weights: bool = False,
     ) -> None:
         if kind not in KINDS:
             raise KernelShapeError(f"kind must be one of {KINDS}, got {kind!r}")
-        self.spec, self.kind = spec, kind
+        self.spec, self.kind, self.constant_weights = spec, kind, bool(constant_weights)
         shapes = param_shapes(spec)
         missing = [k for k in shapes if k not in params]
         if missing:
@@ -157,14 +161,15 @@ class StructuredModel:
         def z(*shape: int) -> wp.array:
             return wp.zeros(shape, dtype=self.scalar, device=self.device)
 
-        ins = [z(s, b, n) for _ in range(4)]
+        inputs = z(4, s, b, n)
+        ins = [inputs[k] for k in range(4)]
         outs = [z(s, b, n) for _ in range(5)] + [z(s, b, n, n), z(s, b), z(s, b)]
 
         def call() -> None:
             model.control(*ins, outs)
 
         call()  # allocates the workspaces outside the capture
-        return ControlCall(*ins, *outs, capture_graph(self.device, call))
+        return ControlCall(*ins, *outs, capture_graph(self.device, call), inputs)
 
     def seed_model(self, seed: int) -> StructuredModel:
         """Seed ``seed`` alone as a one-seed StructuredModel on views of this model's weights and
@@ -175,7 +180,7 @@ class StructuredModel:
         if seed not in self._seed_models:
             one = {k: v[seed : seed + 1] for k, v in self.params.items()}
             grads = {k: v[seed : seed + 1] for k, v in self.grads.items()}
-            self._seed_models[seed] = StructuredModel(self.spec, one, self.kind, grads)
+            self._seed_models[seed] = StructuredModel(self.spec, one, self.kind, grads, self.constant_weights)
         return self._seed_models[seed]
 
     def zero_grads(self) -> None:
@@ -309,8 +314,10 @@ class StructuredModel:
         return self.kind == "lagrangian" and small and self._row_shape()
 
     def _row_shape(self) -> bool:
-        """Whether the networks fit the single-state kernels (depth 2, width a multiple of LANES)."""
-        return self.spec.depth == 2 and self.spec.width % NK.LANES == 0
+        """Whether the networks fit the single-state kernels (depth 2, width a multiple of LANES and
+        at least the feature count)."""
+        sp = self.spec
+        return sp.depth == 2 and sp.width % NK.LANES == 0 and sp.n_in <= sp.width
 
     def _row_control(self, n_states: int) -> bool:
         """Whether ``control`` runs on the single-state kernels (row_control_max_states)."""
@@ -330,9 +337,11 @@ class StructuredModel:
             g = sp.width // NK.LANES
             scratch = [z(s, b, sp.n_in), z(s, b, n, sp.n_in), zb(s, b, g), zb(s, b, n, g), zb(s, b, g)]
             views, heads = {}, {}
-            for net in net_names(sp):
-                w1, wh = (self._lane_view(self.params[f"{net}_{t}"]) for t in ("w1", "wh"))
-                views[net] = (w1, wh)
+            for net in net_names(sp):  # transposed hidden weights (filled per call), lane views
+                p = self.params
+                wt = [z(s, sp.n_in, sp.width), z(s, sp.width, sp.width)]
+                seen = (wt[0], p[f"{net}_b0"], wt[1], p[f"{net}_b1"], p[f"{net}_wh"])
+                views[net] = (*wt, *(self._lane_view(x) for x in seen))
                 hs, cache = head_size(sp, net), (2 * n if net != "vnet" else 0)
                 heads[net] = (z(s, b, hs + cache), z(s, b, n, hs))
             outs = [z(s, b, n) for _ in range(5)] + [z(s, b, n, n), z(s, b), z(s, b)]
@@ -343,28 +352,33 @@ class StructuredModel:
         return self._ws[key]  # type: ignore[return-value]
 
     def _lane_view(self, w: wp.array) -> wp.array:
-        """A contiguous [S, out, in] weight seen as [S, out, in / LANES] lane vectors (no copy)."""
-        s, rows, cols = w.shape
-        strides = (rows * cols * w.strides[2], cols * w.strides[2], NK.LANES * w.strides[2])
-        shape = (s, rows, cols // NK.LANES)
+        """A contiguous [S, ..., in] parameter (a weight [S, out, in] or a bias [S, out]) seen as
+        [S, ..., in / LANES] lane vectors (no copy)."""
+        *lead, cols = w.shape
+        strides = (*w.strides[:-1], NK.LANES * w.strides[-1])
+        shape = (*lead, cols // NK.LANES)
         return wp.array(ptr=w.ptr, dtype=self._vec, shape=shape, strides=strides, device=self.device)
 
     def _row_control_launch(
         self, q: wp.array, qd: wp.array, qdd: wp.array, tau: wp.array, outs: Sequence[wp.array]
     ) -> None:
-        """Launch row_control_kernel for B = q.shape[1] states (outputs as in ``control``)."""
+        """Launch row_control_kernel for B = q.shape[1] states (outputs as in ``control``), after
+        row_weights_kernel has transposed each network's hidden weights (read at every call)."""
         b = q.shape[1]
         rw, p, nets = self._row_workspace(b), self.params, net_names(self.spec)
-
-        def weights(net: str) -> list[wp.array]:
-            w1, wh = rw.views[net]
-            return [p[f"{net}_w0"], p[f"{net}_b0"], w1, p[f"{net}_b1"], wh, p[f"{net}_bh"]]
-
+        weights = {}
+        for net in nets:
+            w0t, w1t, *lanes = rw.views[net]  # lanes: w0^T, b0, w1^T, b1, wh as lane vectors
+            if not (self.constant_weights and rw.transposed):
+                args = [p[f"{net}_w0"], p[f"{net}_w1"], w0t, w1t]
+                self._launch("row_weights_kernel", (self.n_seeds, self.spec.width), args)
+            weights[net] = [*lanes, p[f"{net}_bh"]]
+        rw.transposed = True
         lnet, vnet = nets[0], nets[-1]
         v_row = self.spec.n_chol if self.spec.shared_trunk else 0
         kind = int(self.kind == "hamiltonian")
-        args = [kind, len(nets) - 1, self._sincos, self._ones, self._hyper, self._act]
-        args += [*weights(lnet), *weights(vnet), v_row, q, qd, qdd, tau, *rw.scratch]
+        args = [kind, len(nets) - 1, self._sincos, self._hyper, self._act]
+        args += [*weights[lnet], *weights[vnet], v_row, q, qd, qdd, tau, *rw.scratch]
         args += [*rw.heads[lnet], *rw.heads[vnet], rw.ld, rw.ch, rw.vec, *outs]
         self._launch("row_control_kernel", (self.n_seeds, b), args)
 

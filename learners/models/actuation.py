@@ -72,7 +72,8 @@ UNSUPPORTED_INNER = ("ffnn", "sysid")
 
 
 def smooth_sign(qd, v_eps: float, shape: str = "tanh"):
-    """A smooth, odd ``sign(qd)`` for Coulomb-type friction: numpy array or torch tensor in, same out.
+    """A smooth, odd ``sign(qd)`` for Coulomb-type friction: numpy array, torch tensor or Python float
+    in, same out.
 
     ``shape="tanh"``: ``tanh(qd / v_eps)`` (slope ``1 / v_eps`` at rest); ``"tanh3"``:
     ``tanh(qd / v_eps)^3``, zero slope at rest, so a linearisation at rest (an LQR design) does not read
@@ -82,7 +83,12 @@ def smooth_sign(qd, v_eps: float, shape: str = "tanh"):
         raise ConfigError(f"unknown smooth sign {shape!r}; known: {', '.join(SMOOTH_SIGNS)}")
     if not v_eps > 0:
         raise ConfigError(f"the smooth sign's width v_eps must be > 0, got {v_eps}")
-    t = torch.tanh(qd / v_eps) if isinstance(qd, torch.Tensor) else np.tanh(np.asarray(qd) / v_eps)
+    if isinstance(qd, float):  # one joint of one state (a controller's tick): no numpy overhead
+        t = math.tanh(qd / v_eps)
+    elif isinstance(qd, torch.Tensor):  # (an isinstance of torch.Tensor costs ~0.4 us: second)
+        t = torch.tanh(qd / v_eps)
+    else:
+        t = np.tanh(np.asarray(qd) / v_eps)
     return t if shape == "tanh" else t * t * t
 
 
@@ -207,14 +213,16 @@ class StackedFriction(torch.nn.Module):
 
 def friction_force(qd, coefficients: dict, v_eps: float, sign: str = "tanh"):
     """The friction law ``f(qd) = (F_c + dF exp(-(qd / v_s)^2)) s(qd) + D qd`` (module docstring) for a
-    numpy array or a torch tensor ``qd``; ``coefficients`` (``viscous``, ``coulomb``, ``stiction``,
-    ``stribeck_velocity``, of :meth:`StackedFriction.coefficients`; absent terms are off) broadcast
-    against qd; ``s`` is :func:`smooth_sign` of width ``v_eps`` and shape ``sign``."""
-    tensor = isinstance(qd, torch.Tensor)
+    numpy array, a torch tensor or a Python float ``qd`` (one joint: float coefficients);
+    ``coefficients`` (``viscous``, ``coulomb``, ``stiction``, ``stribeck_velocity``, of
+    :meth:`StackedFriction.coefficients`; absent terms are off) broadcast against qd; ``s`` is
+    :func:`smooth_sign` of width ``v_eps`` and shape ``sign``."""
+    scalar = isinstance(qd, float)
+    tensor = not scalar and isinstance(qd, torch.Tensor)
     f = None
     amp = coefficients.get("coulomb")
     if "stiction" in coefficients:
-        exp = torch.exp if tensor else np.exp
+        exp = math.exp if scalar else torch.exp if tensor else np.exp
         st = coefficients["stiction"] * exp(-((qd / coefficients["stribeck_velocity"]) ** 2))
         amp = st if amp is None else amp + st
     if amp is not None:
@@ -222,7 +230,7 @@ def friction_force(qd, coefficients: dict, v_eps: float, sign: str = "tanh"):
     if "viscous" in coefficients:
         f = coefficients["viscous"] * qd if f is None else f + coefficients["viscous"] * qd
     if f is None:
-        return torch.zeros_like(qd) if tensor else np.zeros_like(qd)
+        return 0.0 if scalar else torch.zeros_like(qd) if tensor else np.zeros_like(qd)
     return f
 
 

@@ -35,6 +35,7 @@ from typing import Any
 import numpy as np
 
 from learners.errors import EnergyNotAvailableError, SingularHessianError
+from sim.protocol import batched_inverse_at, batched_terms_at
 
 MAX_CAPTURED_STATES = 16  # states per evaluation up to which WarpDynamics replays a captured call
 
@@ -158,6 +159,7 @@ class _Captured:
     qdd: np.ndarray
     tau: np.ndarray
     out: list[np.ndarray]  # qdd, H qdd, c, g, tau, H, T, V
+    flat: np.ndarray  # the inputs q, qd, qdd, tau as one flat view [4 S B n]
     zero: list[bool] = field(default_factory=lambda: [True, True])  # qdd, tau buffers hold zeros
 
     def load(self, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray | None, tau: np.ndarray | None) -> None:
@@ -195,7 +197,7 @@ class WarpDynamics:
             for k in param_names(ref.spec)
         }
         self.kind = "hamiltonian" if model.coords == "p" else "lagrangian"
-        self.warp_model = StructuredModel(ref.spec, params, self.kind)
+        self.warp_model = StructuredModel(ref.spec, params, self.kind, constant_weights=True)  # a copy
         self.n_dof = model.n_dof
         self.name = model.name
         self.single = seed_index is not None
@@ -226,8 +228,9 @@ class WarpDynamics:
     def _capture(self, b: int) -> _Captured:
         if b not in self._captured:
             call = self.warp_model.recorded_control(b)
-            bufs = [a.numpy() for a in (call.q, call.qd, call.qdd, call.tau)]
-            self._captured[b] = _Captured(call, *bufs, [a.numpy() for a in call.outputs])
+            flat = call.inputs.numpy()
+            bufs = list(flat)  # q, qd, qdd, tau [S, B, n] (views)
+            self._captured[b] = _Captured(call, *bufs, [a.numpy() for a in call.outputs], flat.reshape(-1))
         return self._captured[b]
 
     def _run(self, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray | None, tau: np.ndarray | None):
@@ -284,6 +287,36 @@ class WarpDynamics:
         out = self._run(q, qd, qdd, tau)
         keys = ("qdd", "hqdd", "c", "g", "tau", "H", "T", "V")
         return {k: self._ret(o) for k, o in zip(keys, out, strict=True)}
+
+    # ---- one state (sim.protocol.inverse_at / terms_at) -----------------------------------------
+    def _one(self, q: list[float], qd: list[float], qdd: list[float] | None) -> list[np.ndarray]:
+        """The outputs ``[1, 1, ...]`` of the captured B = 1 call at one state of this seed."""
+        if not self.single:
+            raise ValueError("a single-state evaluation needs one seed: use model.dynamics(k)")
+        c = self._captured[1]
+        if qdd is not None:  # one write: q, qd, qdd are consecutive in the flat inputs (S = B = 1)
+            c.flat[: 3 * self.n_dof] = [*q, *qd, *qdd]
+        else:
+            zeros = [] if c.zero[0] else [0.0] * self.n_dof  # clear qdd unless it holds zeros
+            c.flat[: 2 * self.n_dof + len(zeros)] = [*q, *qd, *zeros]
+        c.zero[0] = qdd is None
+        c.call.run()
+        self._last = None  # the buffers the cache refers to have changed
+        return c.out
+
+    def inverse_at(self, q: list[float], qd: list[float], qdd: list[float]) -> list[float]:
+        """``tau = H qdd + c + g`` (n floats) at one state: one captured kernel call."""
+        return self._one(q, qd, qdd)[4][0, 0].tolist()
+
+    def terms_at(
+        self, q: list[float], qd: list[float], qd_energy: list[float]
+    ) -> tuple[list[list[float]], list[float], float, float]:
+        """``(H, b = c + g, T(q, qd_energy) = 1/2 qd_e^T H qd_e, V)`` at one state: one kernel call."""
+        out = self._one(q, qd, None)
+        h = out[5][0, 0].tolist()
+        rows = zip(qd_energy, h, strict=True)
+        t = 0.5 * sum(vi * hij * vj for vi, row in rows for hij, vj in zip(row, qd_energy, strict=True))
+        return h, out[4][0, 0].tolist(), t, float(out[7][0, 0])
 
     # ---- DynamicsModel -----------------------------------------------------------------------
     def inverse(self, q, qd, qdd) -> np.ndarray:
@@ -415,6 +448,10 @@ class ActuatedDynamics:
         if model.friction is not None:  # [S', n], the friction law's coefficients in model units
             co = model.friction.coefficients()
             self.coefficients = {k: v.detach()[sel].double().numpy()[:, None, :] for k, v in co.items()}
+            if self.single:  # per joint, floats: the single-state path (_friction_at)
+                self._joint_coefficients = [
+                    {k: float(v[0, 0, j]) for k, v in self.coefficients.items()} for j in range(self.n_dof)
+                ]
         self.g_nets = None
         if model.g_net is not None:
             seeds = range(model.S)[sel]
@@ -445,6 +482,35 @@ class ActuatedDynamics:
         qs = q if q.shape[0] == len(self.g_nets) else np.broadcast_to(q, (len(self.g_nets), *q.shape[1:]))
         g = np.stack([net(features(x, self.continuous)) for net, x in zip(self.g_nets, qs, strict=True)])
         return self._ret(np.eye(n) + g.reshape(*g.shape[:-1], n, n))
+
+    def _friction_at(self, qd: list[float]) -> list[float]:
+        """``f(qd) = s f'(qd)`` (n floats) at one state, joint by joint on floats (the one law)."""
+        if self.friction_cfg is None:
+            return [0.0] * self.n_dof
+        cfg, s = self.friction_cfg, self.s
+        joints = zip(qd, self._joint_coefficients, strict=True)
+        return [s * self._law(v, co, cfg.v_eps, cfg.sign) for v, co in joints]
+
+    def inverse_at(self, q: list[float], qd: list[float], qdd: list[float]) -> list[float]:
+        """``tau`` (n floats) at one state; the white-box actuator on floats around the inner model's
+        single-state call, the black-box one through the batched path."""
+        if self.g_nets is not None or not hasattr(self.inner, "inverse_at"):
+            return batched_inverse_at(self, q, qd, qdd)
+        s = self.s
+        rb = self.inner.inverse_at(q, qd, qdd)
+        return [s * t + f for t, f in zip(rb, self._friction_at(qd), strict=True)]
+
+    def terms_at(
+        self, q: list[float], qd: list[float], qd_energy: list[float]
+    ) -> tuple[list[list[float]], list[float], float, float]:
+        """``(A = s H, b = s (c + g) + f(qd), s T, s V)`` at one state (white-box actuator); with the
+        black-box one, A and b by the batched path."""
+        if self.g_nets is not None or not hasattr(self.inner, "terms_at"):
+            return batched_terms_at(self, q, qd, qd_energy)
+        h, b, t, v = self.inner.terms_at(q, qd, qd_energy)
+        s = self.s
+        a = [[s * x for x in row] for row in h]
+        return a, [s * x + f for x, f in zip(b, self._friction_at(qd), strict=True)], s * t, s * v
 
     def inverse(self, q, qd, qdd) -> np.ndarray:
         rhs = self.s * _f64(self.inner.inverse(q, qd, qdd)) + self.friction(qd)
