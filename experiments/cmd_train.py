@@ -17,6 +17,9 @@ VECTOR_KEYS = ("q", "qd", "qdd", "tau", "m", "c", "g", "p", "pdot")
 DEFAULT_UNIFORM_SAMPLES = 100_000  # --dataset uniform
 RUN_MARKERS = ("model.ckpt", "train_summary.json")  # files that make a folder a training run
 MAX_ROLLOUT_SUBSTEPS = 1000
+DEFAULT_BEYOND = 2.0  # delan evaluate --ensemble: velocity / torque factor of the out-of-domain set
+MAX_BEYOND = 100.0
+BEYOND_SAMPLES = 10_000  # ... and its size
 
 
 def _add_data_args(p) -> None:
@@ -70,6 +73,18 @@ def register(sub) -> None:
     ev.add_argument("checkpoint")
     _add_data_args(ev)
     ev.add_argument("--out", help="write the metrics JSON here")
+    ev.add_argument(
+        "--ensemble",
+        action="store_true",
+        help="also the S seeds as an ensemble: spread vs error calibration in domain and beyond it",
+    )
+    ev.add_argument(
+        "--beyond",
+        type=float,
+        default=DEFAULT_BEYOND,
+        help=f"--ensemble: out-of-domain samples up to this factor past the uniform box ({DEFAULT_BEYOND})",
+    )
+    ev.add_argument("--ensemble-npz", help="--ensemble: per-state mean and std over seeds to this .npz")
     ev.set_defaults(func=_evaluate)
 
     ro = sub.add_parser("rollout", help="roll a checkpoint out on test trajectories; VPT per seed")
@@ -232,22 +247,67 @@ def _evaluate(args) -> int:
     from experiments import cli_checks as C
     from learners.metrics import inverse_metrics, summarize
     from learners.training import load_trained
+    from sim.errors import ArgumentError
     from sim.outputs import write_text_atomic
 
     _check_data_args(args)
     C.check_output_file("--out", args.out)
     C.check_not_same_file("checkpoint", args.checkpoint, "--out", args.out)
+    C.check_float("--beyond", args.beyond, above=1.0, maximum=MAX_BEYOND)
+    C.check_output_file("--ensemble-npz", args.ensemble_npz, suffix=".npz")
+    if args.ensemble_npz and not args.ensemble:
+        raise ArgumentError("--ensemble-npz needs --ensemble")
     model, ck = load_trained(args.checkpoint)
-    train, test, system = load_arrays(args)
+    ds = None
+    if args.data:
+        from sim.datasets import load_dataset
+
+        ds = load_dataset(args.data)
+    train, test, system = load_arrays(args, ds)
     _check_compatible(ck, train["q"].shape[1], system, args.checkpoint)
-    res = inverse_metrics(model, test if test is not None else train)
+    arrays = test if test is not None else train
+    res = inverse_metrics(model, arrays)
     res.pop("_pred")
     out = {k: summarize(v) for k, v in res.items()}
+    if args.ensemble:
+        out["ensemble"] = _ensemble(model, arrays, system, None if ds is None else ds.meta, args)
     text = json.dumps(out, indent=1)
     if args.out:
         write_text_atomic(args.out, text)
     print(text)
     return 0
+
+
+def _ensemble(model, arrays: dict, system_name: str, meta: dict | None, args) -> dict:
+    """The seeds as an ensemble (learners.ensemble): tau's spread-error calibration on the evaluated
+    set, on a set past the data's uniform box by ``--beyond`` (velocities, and accelerations or
+    torques as the data set sampled them; ``meta``: the ``--data`` set's, None for the built-in sets)
+    and on both together ("mixed": does the spread find the far states' errors?), the last two in the
+    evaluated set's unit (its tau variance); the per-state statistics to ``--ensemble-npz``."""
+    import sim
+    from experiments.model_prediction import UNIFORM_QDD_LIMITS
+    from learners.ensemble import ensemble_stats, evaluate_ensemble
+    from learners.metrics import PASSIVE_VAR_FLOOR, floored_variance, seed_predictions
+    from sim import generators
+    from sim.outputs import atomic_write
+
+    if meta is None:  # the built-in pendulum2 sets (load_arrays): no damping, qdd sampled
+        system, qdd_limits = sim.load_system(system_name, damping=False), UNIFORM_QDD_LIMITS
+    else:  # as `delan data generate` labels (the default system); qdd sampled if the set was
+        system, qdd_limits = sim.load_system(system_name), meta.get("ranges", {}).get("qdd_abs_max")
+    floor = 0.0 if all(system.actuated) else PASSIVE_VAR_FLOOR
+    far = generators.uniform(system, BEYOND_SAMPLES, seed=1, qdd_limits=qdd_limits, beyond=args.beyond).arrays
+    both = {k: np.concatenate([arrays[k], far[k]]) for k in ("q", "qd", "qdd", "tau")}
+    pred = seed_predictions(model, arrays)
+    scale = floored_variance(np.asarray(arrays["tau"], dtype=np.float64), floor)  # the domain's unit
+    res = {"in_domain": evaluate_ensemble(model, arrays, rel_floor=floor, pred=pred)}
+    res["beyond"] = {"factor": args.beyond, **evaluate_ensemble(model, far, rel_floor=floor, scale=scale)}
+    res["mixed"] = evaluate_ensemble(model, both, rel_floor=floor, scale=scale)
+    if args.ensemble_npz:
+        stats = ensemble_stats(pred)
+        with atomic_write(args.ensemble_npz) as f:
+            np.savez(f, **{f"{k}_{m}": v[m] for k, v in stats.items() for m in ("mean", "std")})
+    return res
 
 
 def _rollout(args) -> int:

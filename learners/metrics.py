@@ -18,13 +18,18 @@ numpy arrays ``[B, n]`` (or trajectories ``[B, T, n]``); per-seed results are ``
   ``||x_hat - x|| / (||x_hat|| + ||x||)`` exceeds 0.025 with ``x = (q, qd)``. A diverged
   (undefined) step ends the valid time.
 - energy drift: ``max_t |E_t - E_0|`` (J) of the model's own energy along its rollout.
+- calibration of an ensemble's spread against its error (:func:`calibration`): Spearman rank
+  correlation, AUROC of the spread for the top-10 % errors, a binned reliability table.
 """
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import torch
 
+from learners.errors import EnergyNotAvailableError
 from learners.losses import rk4_rollout
 from learners.models.base import StackedModel
 
@@ -80,15 +85,19 @@ def _t(model: StackedModel, x: np.ndarray) -> torch.Tensor:
     return model._t(np.asarray(x, dtype=np.float64))
 
 
-def inverse_metrics(
-    model: StackedModel, test: dict[str, np.ndarray], chunk: int = 4096
-) -> dict[str, np.ndarray]:
-    """tau / inertial / coriolis / gravity nMSE and forward-model state error, per seed.
+VECTOR_QUANTITIES = ("tau", "m", "c", "g", "qdd")  # [S, B, n] predictions; a data set's target keys
 
-    ``test`` needs ``q, qd, qdd, tau`` and, for the components, ``m`` (= H qdd), ``c``, ``g``.
-    """
-    q, qd, qdd, tau = (np.asarray(test[k], dtype=np.float64) for k in ("q", "qd", "qdd", "tau"))
-    outs: dict[str, list] = {k: [] for k in ("tau", "m", "c", "g", "qdd", "valid")}
+
+def seed_predictions(
+    model: StackedModel, arrays: dict[str, np.ndarray], chunk: int = 4096, structure: bool = True
+) -> dict[str, np.ndarray]:
+    """Every seed's predictions at the states of ``arrays`` (``q, qd, qdd, tau`` ``[B, n]``):
+    ``tau`` (inverse at qdd), ``m = H qdd``, ``c``, ``g``, ``qdd`` (forward at tau) ``[S, B, n]`` and
+    ``valid [S, B]`` (the forward map is defined); with ``structure`` also ``H [S, B, n, n]`` and the
+    energy ``T, V [S, B]`` (absent for a model without energy). Non-finite predictions stay NaN."""
+    q, qd, qdd, tau = (np.asarray(arrays[k], dtype=np.float64) for k in ("q", "qd", "qdd", "tau"))
+    outs: dict[str, list] = {k: [] for k in (*VECTOR_QUANTITIES, "valid", "H", "T", "V")}
+    energy = structure
     for s in range(0, len(q), chunk):
         sl = slice(s, s + chunk)
         qt, qdt, qddt, taut = (_t(model, x[sl]) for x in (q, qd, qdd, tau))
@@ -100,7 +109,28 @@ def inverse_metrics(
             f, v = model.forward_t(qt, qdt, taut)
             outs["qdd"].append(_np(f))
             outs["valid"].append(_np(v).astype(bool))
-    cat = {k: np.concatenate(v, axis=1) for k, v in outs.items()}
+            if structure:
+                outs["H"].append(_np(model.mass_matrix_t(qt)))
+            if energy:
+                try:
+                    kin, pot = model.energy_t(qt, qdt)
+                except (EnergyNotAvailableError, NotImplementedError):
+                    energy = False  # the FF-NN: no energy
+                else:
+                    outs["T"].append(_np(kin))
+                    outs["V"].append(_np(pot))
+    return {k: np.concatenate(v, axis=1) for k, v in outs.items() if v}
+
+
+def inverse_metrics(
+    model: StackedModel, test: dict[str, np.ndarray], chunk: int = 4096
+) -> dict[str, np.ndarray]:
+    """tau / inertial / coriolis / gravity nMSE and forward-model state error, per seed.
+
+    ``test`` needs ``q, qd, qdd, tau`` and, for the components, ``m`` (= H qdd), ``c``, ``g``.
+    """
+    qdd, tau = (np.asarray(test[k], dtype=np.float64) for k in ("qdd", "tau"))
+    cat = seed_predictions(model, test, chunk, structure=False)
     valid = cat["valid"] & np.isfinite(cat["qdd"]).all(-1)
     inv_ok = np.isfinite(cat["tau"]).all(-1)
     res = {"tau_nmse": nmse(np.nan_to_num(cat["tau"]), tau, inv_ok)}
@@ -219,3 +249,85 @@ def energy_tracking_error(
     err = (_np(kin) + _np(pot)).reshape(-1, B, T) - energy[None]
     err = err - err.mean(-1, keepdims=True)
     return np.sqrt((err**2).mean(-1))
+
+
+# ---------------------------------------------------------------------------------------------- calibration
+# How well an ensemble's spread (the S stacked seeds' disagreement) predicts its error, per sample:
+# rank correlation, the AUROC of the spread as a detector of the largest errors, and a reliability
+# table (error against spread, binned by spread).
+
+
+def _ranks(x: np.ndarray) -> np.ndarray:
+    """Ranks 1..B of ``x [B]``, ties given their average rank (scipy.stats.rankdata)."""
+    from scipy.stats import rankdata
+
+    return rankdata(np.asarray(x, dtype=np.float64))
+
+
+def spearman(x: np.ndarray, y: np.ndarray) -> float:
+    """Spearman rank correlation of ``x, y [B]`` (Pearson correlation of their average ranks); NaN
+    when either is constant."""
+    rx, ry = _ranks(x), _ranks(y)
+    rx, ry = rx - rx.mean(), ry - ry.mean()
+    den = math.sqrt(float((rx * rx).sum() * (ry * ry).sum()))
+    return float((rx * ry).sum() / den) if den > 0 else float("nan")
+
+
+def auroc(score: np.ndarray, positive: np.ndarray) -> float:
+    """Area under the ROC curve of ``score [B]`` for detecting ``positive [B]`` (bool): the probability
+    that a random positive scores above a random negative, ties counting one half (Mann-Whitney U);
+    NaN without both classes."""
+    pos = np.asarray(positive, dtype=bool)
+    n_pos, n_neg = int(pos.sum()), int((~pos).sum())
+    if n_pos == 0 or n_neg == 0:
+        return float("nan")
+    r = _ranks(score)
+    return float((r[pos].sum() - n_pos * (n_pos + 1) / 2.0) / (n_pos * n_neg))
+
+
+def top_fraction(error: np.ndarray, fraction: float = 0.1) -> np.ndarray:
+    """``[B]`` bool: the ``ceil(fraction B)`` samples of largest ``error`` (ties broken by position)."""
+    if not 0.0 < fraction < 1.0:
+        raise ValueError(f"fraction must be in (0, 1), got {fraction}")
+    e = np.asarray(error, dtype=np.float64)
+    k = math.ceil(fraction * e.size)
+    out = np.zeros(e.size, dtype=bool)
+    out[np.argsort(-e, kind="stable")[:k]] = True
+    return out
+
+
+def reliability(spread: np.ndarray, error: np.ndarray, bins: int = 10) -> dict[str, list]:
+    """Error against predicted spread in ``bins`` equal-count bins of the spread: per bin the mean
+    spread, the mean error and the sample count (a calibrated spread has mean error ~ mean spread
+    when both are the same kind of quantity, e.g. variances)."""
+    s, e = np.asarray(spread, dtype=np.float64), np.asarray(error, dtype=np.float64)
+    order = np.argsort(s, kind="stable")
+    parts = [p for p in np.array_split(order, min(bins, s.size)) if p.size]
+    return {
+        "spread_mean": [float(s[p].mean()) for p in parts],
+        "error_mean": [float(e[p].mean()) for p in parts],
+        "count": [int(p.size) for p in parts],
+    }
+
+
+def calibration(spread: np.ndarray, error: np.ndarray, fraction: float = 0.1, bins: int = 10) -> dict:
+    """Spread-error calibration of an ensemble over B samples: ``spearman``, ``auroc`` (of the spread
+    for the top ``fraction`` errors), ``reliability`` (:func:`reliability`), and the mean spread and
+    error; samples with a non-finite spread or error are left out and counted (``invalid``)."""
+    s, e = np.asarray(spread, dtype=np.float64), np.asarray(error, dtype=np.float64)
+    if s.shape != e.shape or s.ndim != 1:
+        raise ValueError(f"spread and error must be [B] arrays of one shape, got {s.shape} and {e.shape}")
+    ok = np.isfinite(s) & np.isfinite(e)
+    s, e = s[ok], e[ok]
+    if s.size < 2:
+        raise ValueError(f"calibration needs at least 2 finite samples, got {s.size}")
+    return {
+        "samples": int(s.size),
+        "invalid": int((~ok).sum()),
+        "spearman": spearman(s, e),
+        "auroc": auroc(s, top_fraction(e, fraction)),
+        "top_fraction": fraction,
+        "mean_spread": float(s.mean()),
+        "mean_error": float(e.mean()),
+        "reliability": reliability(s, e, bins),
+    }

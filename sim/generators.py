@@ -72,32 +72,52 @@ def _state_box(system) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return lim, system.qd_limits, system.tau_limits
 
 
-def uniform(system, samples: int = 100_000, seed: int = 0, qdd_limits=None) -> Dataset:
+def uniform(
+    system, samples: int = 100_000, seed: int = 0, qdd_limits=None, beyond: float | None = None
+) -> Dataset:
     """i.i.d. samples uniform over the state domain: q in the joint box (±π continuous), qd in
     ``±qd_limits``, and either tau in ``±tau_limits`` (0 on passive joints) with qdd from forward
     dynamics (the default), or - given ``qdd_limits [n]`` (rad/s^2 or m/s^2) - qdd uniform in
     ``±qdd_limits`` with tau from inverse dynamics (fully actuated systems only: a passive joint
-    would need a non-zero torque)."""
+    would need a non-zero torque).
+
+    ``beyond`` (> 1): an out-of-domain set for the same box -- qd and tau (or qdd) uniform in
+    ``±beyond`` times their ranges, keeping only samples with at least one of them outside the
+    1x box (positions stay in the joint box: a joint's limits are physical)."""
     if samples <= 0:
         raise DatasetError(f"samples must be positive, got {samples}")
+    if beyond is not None and not beyond > 1.0:
+        raise DatasetError(f"beyond must be a factor > 1, got {beyond}")
     rng = np.random.default_rng(seed)
     qlim, qdlim, taulim = _state_box(system)
     n = system.n_dof
-    q = rng.uniform(qlim[:, 0], qlim[:, 1], (samples, n))
-    qd = rng.uniform(-qdlim, qdlim, (samples, n))
-    ranges = {"q": qlim.tolist(), "qd": (-qdlim).tolist() + qdlim.tolist()}
-    if qdd_limits is None:
-        tau = rng.uniform(-taulim, taulim, (samples, n))
-        arrays = label_samples(system, q, qd, tau=tau)
-        ranges["tau_abs_max"] = taulim.tolist()
-    else:
+    if qdd_limits is not None:
         qddlim = np.asarray(qdd_limits, dtype=np.float64)
         if qddlim.shape != (n,) or not np.all(np.isfinite(qddlim) & (qddlim > 0)):
             raise DatasetError(f"qdd_limits must be {n} positive numbers, got {qdd_limits!r}")
         if not np.all(system.actuated):
             raise DatasetError(f"{system.name} has passive joints: sample tau, not qdd")
-        qdd = rng.uniform(-qddlim, qddlim, (samples, n))
-        arrays = label_samples(system, q, qd, qdd=qdd)
+    last = qddlim if qdd_limits is not None else taulim  # the third sampled quantity's range
+    f = 1.0 if beyond is None else float(beyond)
+    q, qd, x = np.zeros((0, n)), np.zeros((0, n)), np.zeros((0, n))
+    while len(q) < samples:  # one draw without `beyond`; rejection of the inner box with it
+        q_k = rng.uniform(qlim[:, 0], qlim[:, 1], (samples, n))
+        qd_k = rng.uniform(-f * qdlim, f * qdlim, (samples, n))
+        x_k = rng.uniform(-f * last, f * last, (samples, n))
+        keep = (
+            np.ones(samples, bool)
+            if beyond is None
+            else ((np.abs(qd_k) > qdlim) | (np.abs(x_k) > last)).any(1)
+        )
+        q, qd, x = (np.concatenate([a, b[keep]])[:samples] for a, b in ((q, q_k), (qd, qd_k), (x, x_k)))
+    ranges = {"q": qlim.tolist(), "qd": (-qdlim).tolist() + qdlim.tolist()}
+    if beyond is not None:
+        ranges["beyond"] = f
+    if qdd_limits is None:
+        arrays = label_samples(system, q, qd, tau=x)
+        ranges["tau_abs_max"] = taulim.tolist()
+    else:
+        arrays = label_samples(system, q, qd, qdd=x)
         ranges["qdd_abs_max"] = qddlim.tolist()
     return Dataset(arrays, _meta(system, "uniform", seed, None, "train", ranges=ranges))
 

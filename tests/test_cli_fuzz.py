@@ -120,7 +120,7 @@ COMMANDS: dict[str, tuple[list[str], dict[str, object]]] = {
     ),
     "evaluate": (
         ["evaluate", "{ckpt}", "--data", "{tiny}", "--out", "{out_json}"],
-        {"--samples": Int(10**30)},
+        {"--samples": Int(10**30), "--beyond": Float(1, 100, lo_open=True)},
     ),
     "rollout": (
         ["rollout", "{ckpt}", "--out", "{out_npz}"],

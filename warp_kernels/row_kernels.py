@@ -10,8 +10,9 @@ a layer's outputs instead: ``row_weights_kernel`` transposes the two hidden laye
 ``[S, in, out]``, read as ``[S, in, out / 16]`` lane vectors, so row group g of ``W x`` is a sum of
 broadcast multiply-adds ``x_i * W^T[i, g]`` over the inputs (no horizontal sums: ~3x faster than
 dot products of the rows), for the value and each tangent ``act'(z) W jx``. The identity head (a few
-rows) takes lane-vector dot products of its rows (a zero-copy view). Per-state scratch: features ``x [S, B, n_in]``, ``jx [S, B, n, n_in]``; hidden layers
-``h [S, B, G]``, ``jh [S, B, n, G]`` lane vectors (``G = width / 16``). The head rows and their
+rows) takes lane-vector dot products of its rows (a zero-copy view). Per-state scratch: features
+``x [S, B, n_in]``, ``jx [S, B, n, n_in]``; hidden layers ``h [S, B, G]``, ``jh [S, B, n, G]`` lane
+vectors (``G = width / 16``). The head rows and their
 tangents are written in the layout of ``unpack_blk_kernel`` (with the cached ``L_ii`` and sigmoid
 rows), then ``_control_state`` runs on them. Forward only.
 """
