@@ -10,7 +10,9 @@ registry's system identification at its nominal parameters), ``delan-structured`
 experiments train it: learned viscous + Coulomb friction and a torque scale around the structured
 Lagrangian), ``delan-structured-bare``, ``hnn-structured``, ``delan-blackbox``, ``hnn-blackbox`` and
 ``ffnn`` (networks of ``--widths`` units, depth 2, untrained: the latency does not depend on the
-weights), and ``none`` (a model that returns zeros: the controller's own cost).
+weights), ``delan-ensemble8`` (the mean of an 8-seed stack, ``learners.ensemble.EnsembleDynamics``:
+one Warp call for all seeds) beside ``delan-seed-of-8`` (one seed of that stack alone), and ``none``
+(a model that returns zeros: the controller's own cost).
 
 The Furuta controller is built on the analytic model (gains, LQR) and then runs its swing-up branch on
 the model under test -- per step one ``sim.protocol.terms_at`` (the affine inverse and the energy at
@@ -42,6 +44,7 @@ from experiments.cli import configure_process
 # what an untrained model may raise at some states (a singular Hessian, a failed eigensolver): reported
 # in the table; anything else (an import, a bug) is an error of the benchmark
 MODEL_ERRORS = (ArithmeticError, RuntimeError, ValueError, np.linalg.LinAlgError)
+ENSEMBLE_SEEDS = 8  # seeds of the ensemble rows
 MIN_STEPS = 200  # steps of a round at least (a round is cut at --budget seconds after these)
 CONTINUOUS = {"furuta": [False, True], "wam4": [False] * 4}
 DELAN_FRICTION = dict(viscous=True, coulomb=True, v_eps=0.02, sign="tanh3")  # the control experiments'
@@ -97,6 +100,13 @@ def learned(name: str, system: str, width: int, seeds: int = 2):
     if name == "delan-structured":
         model = wrap_model(model, FrictionConfig(**DELAN_FRICTION), tau_scale=0.01)
     return model
+
+
+def ensemble(system: str, width: int):
+    """The seeds' mean of an untrained ENSEMBLE_SEEDS-seed bare DeLaN (learners.ensemble.EnsembleDynamics)."""
+    from learners.ensemble import EnsembleDynamics
+
+    return EnsembleDynamics(learned("delan-structured-bare", system, width, ENSEMBLE_SEEDS))
 
 
 def analytic(system):
@@ -204,6 +214,13 @@ def controllers_for(system, width_list: list[int], extra: dict[str, Callable] | 
             out[f"{name} w{width}"] = lambda n=name, w=width: make(
                 system, learned(n, system.name, w).dynamics(0)
             )
+        # the ensemble: the mean of ENSEMBLE_SEEDS seeds in one Warp call, beside one of its seeds alone
+        out[f"delan-ensemble{ENSEMBLE_SEEDS} w{width}"] = lambda w=width: make(
+            system, ensemble(system.name, w)
+        )
+        out[f"delan-seed-of-{ENSEMBLE_SEEDS} w{width}"] = lambda w=width: make(
+            system, learned("delan-structured-bare", system.name, w, ENSEMBLE_SEEDS).dynamics(0)
+        )
     for key, factory in (extra or {}).items():
         out[key] = lambda f=factory: make(system, f(system))
     return out

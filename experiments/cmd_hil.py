@@ -31,6 +31,7 @@ import math
 from pathlib import Path
 
 _CONTROLLERS = ("energy", "id", "zero")
+FALLBACKS = ("hold", "zero")  # hil_emulator.supervisor.FALLBACKS (not imported: the CLI starts light)
 _CLOCKS = ("virtual", "wall")
 MAX_LATENCY_US = 1e6  # modelled controller latency, us (1 s: anything above is a unit mistake)
 _MODEL_HELP = "analytic | rigid | newton | PATH.ckpt (or a run folder) | module:factory"
@@ -109,6 +110,7 @@ def _record(args) -> int:
     C.check_float("--drop", args.drop, minimum=0.0, below=1.0)
     C.check_float("--jitter-ns", args.jitter_ns, minimum=0.0, maximum=MAX_JITTER_NS)
     C.check_int("--seed-index", args.seed_index, minimum=0)
+    C.check_float("--supervise", args.supervise, above=0.0)
     latency = _latency(args)
     max_fraction = _miss_fraction(args, args.deadline_policy)
     _check_mcap_out(args)
@@ -143,6 +145,9 @@ def _record(args) -> int:
         clock=args.clock,
         latency=latency,
         seed_index=args.seed_index,
+        ensemble=args.ensemble,
+        supervise=args.supervise,
+        fallback=args.fallback,
     )
     problem = _health(summary, summary["deadline_misses"], summary["controller_calls"], max_fraction)
     _print(summary)
@@ -169,13 +174,14 @@ def _latency(args):
 
 def _replay(args) -> int:
     from experiments import cli_checks as C
-    from hil_emulator.emulator import default_hardware, make_controller, replay, resolve_model
+    from hil_emulator.emulator import build_controller, default_hardware, replay
     from hil_emulator.errors import McapReadError
     from hil_emulator.mcap_io import read_mcap
     from sim import load_system
 
     C.check_system("--system", args.system)
     C.check_int("--seed-index", args.seed_index, minimum=0)
+    C.check_float("--supervise", args.supervise, above=0.0)
     max_fraction = _miss_fraction(args, None)
     if args.out is not None:
         _check_mcap_out(args)
@@ -189,8 +195,9 @@ def _replay(args) -> int:
             )
     system = load_system(name)
     hw = default_hardware(system)
-    model = resolve_model(args.model, system, args.seed_index)
-    controller = make_controller(args.controller, model, hw, system.name)
+    controller, _ = build_controller(
+        system, args.controller, args.model, hw, args.seed_index, args.ensemble, args.supervise, args.fallback
+    )
     result = replay(args.input, controller, args.out, any_schema=args.any_schema, clock=args.clock)
     summary = {"system": system.name, **result.as_dict(), "out": args.out}
     problem = _health(summary, result.deadline_misses, result.controller_calls, max_fraction)
@@ -245,6 +252,24 @@ def register(subparsers) -> None:
             help="with a checkpoint --model: the seed of its stacked model to run (default 0)",
         )
 
+    def ensemble(sp):
+        sp.add_argument(
+            "--ensemble",
+            action="store_true",
+            help="with a checkpoint --model: the mean of all its seeds (their spread is the uncertainty)",
+        )
+        sp.add_argument(
+            "--supervise",
+            type=float,
+            default=None,
+            metavar="THRESHOLD",
+            help="with --ensemble: fall back once the seeds' torque spread (max over joints, N m) passes "
+            "THRESHOLD for 3 calls; /controller/uncertainty logs it, /events the switch",
+        )
+        sp.add_argument(
+            "--fallback", choices=FALLBACKS, default="hold", help="--supervise: hold position (PD) or zero"
+        )
+
     def max_miss(sp):
         sp.add_argument(
             "--max-miss-fraction",
@@ -260,6 +285,7 @@ def register(subparsers) -> None:
     r.add_argument("--controller", required=True, choices=_CONTROLLERS)
     r.add_argument("--model", default="analytic", help=f"the controller's model: {_MODEL_HELP}")
     seed_index(r)
+    ensemble(r)
     r.add_argument("--duration", type=float, default=10.0, help="seconds (500 ticks per second)")
     r.add_argument("--out", required=True, help="output .mcap")
     r.add_argument("--seed", type=int, default=0)
@@ -308,6 +334,7 @@ def register(subparsers) -> None:
     p2.add_argument("--controller", required=True, choices=_CONTROLLERS)
     p2.add_argument("--model", default="analytic", help=f"the controller's model: {_MODEL_HELP}")
     seed_index(p2)
+    ensemble(p2)
     p2.add_argument(
         "--clock",
         choices=_CLOCKS,

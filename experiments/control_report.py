@@ -230,6 +230,33 @@ def id_figure(out: Path, metrics: dict) -> str:
     return path.name
 
 
+def _supervisor_lines(tr: dict, scales: list[str], eval_s: float) -> list[str]:
+    """The supervised ensemble against the unsupervised one: joint-side MSE and time in the fallback
+    per scale (empty without a supervised entry)."""
+    sup = {m: per for m, per in tr.items() if "fallback_s" in next(iter(per.values()))}
+    if not sup or "delan-ensemble" not in tr:
+        return []
+    lines = [
+        "Uncertainty supervisor (the DeLaN seeds as an ensemble; hold position once the seeds' torque "
+        "spread passes the 99th percentile of its value on the 1x training data):",
+        "",
+        "| | " + " | ".join(scales) + " |",
+        "|---|" + "---|" * len(scales),
+        "| ensemble MSE, no supervisor | "
+        + " | ".join(f"{tr['delan-ensemble'][sc]['mse_joint']['mean']:.2e}" for sc in scales)
+        + " |",
+    ]
+    for m, per in sup.items():
+        mse = " | ".join(f"{per[sc]['mse_joint']['mean']:.2e}" for sc in scales)
+        lines.append(f"| {m} MSE | {mse} |")
+        lines.append(
+            f"| {m}: time in fallback (s of {eval_s:.0f}) | "
+            + " | ".join(f"{per[sc]['fallback_s']['mean']:.2f}" for sc in scales)
+            + " |"
+        )
+    return [*lines, ""]
+
+
 def id_report(metrics: dict) -> str:
     s = metrics["settings"]
     lines = [
@@ -267,6 +294,7 @@ def id_report(metrics: dict) -> str:
                 nm = v["fit_tau_nmse_test"].get(model)
                 lines.append(f"| {model} | " + " | ".join(cells) + f" | {_fmt(nm['mean'] if nm else None)} |")
             lines.append("")
+        lines += _supervisor_lines(tr, scales, s["eval_s"])
         d = v["data"]
         lines += [f"Data: {d['recorded_s']:.0f} s, {d['samples']} samples, stop: {d['stop']}.", ""]
     f = metrics.get("findings") or {}

@@ -11,7 +11,11 @@
    nominal parameters), ``ffnn`` and ``delan`` (structured Lagrangian with friction), S seeds stacked;
 4. **track** the *test* reference (per-joint frequencies differ from the training one, as in the
    paper) at velocity scales 1x..4x with each model; tracking MSE (rad²) per scale and model over
-   ``seeds`` seeds (hardware noise seed; learned models use trained seed k).
+   ``seeds`` seeds (hardware noise seed; learned models use trained seed k). With two or more DeLaN
+   seeds also ``delan-ensemble`` (the controller on the seeds' mean) and ``delan-supervised`` (the
+   same under :class:`~hil_emulator.supervisor.UncertaintySupervisor`: it holds position once the
+   seeds' torque spread passes the 99th percentile of its value on the 1x training data), with the
+   time spent in that fallback per scale.
 
 Model violation (``violations``): ``"motor_encoder"`` -- the encoders sit on the motor side of a
 compliant cable drive, so the controller sees ``q_m = q + tau / K_cable`` (quasi-static cable
@@ -40,6 +44,7 @@ import numpy as np
 from experiments.control_training import fit_sysid, train_delan, train_ffnn
 from experiments.progress import Report, Steps, no_report
 from hil_emulator.controllers import CosineReference
+from learners.ensemble import EnsembleDynamics, uncertainty_threshold
 from learners.metrics import PASSIVE_VAR_FLOOR, tau_nmse
 from sim.outputs import write_text_atomic
 
@@ -49,6 +54,7 @@ VIOLATIONS = ("none", "motor_encoder")
 CABLE_STIFFNESS = (1500.0, 1500.0, 800.0, 500.0)  # N m / rad at the joint (chosen; cable-drive order)
 DEADLINE_POLICY = "log"  # late results are applied and counted (outcomes independent of machine load)
 SKIP_S = 0.5  # s: tracking error counted after this (initial transient)
+SUPERVISOR_QUANTILE = 0.99  # the supervisor's threshold: this quantile of the 1x training data's spread
 
 
 def reference(kind: str, scale: float = 1.0) -> CosineReference:
@@ -178,15 +184,32 @@ def collect(system, plant, preset: IdPreset, path: Path, violation: str, seed: i
     return arrays, {"recorded_s": res.duration_s, "stop": res.stop_reason, "samples": len(arrays["q"])}
 
 
-def track(system, plant, model, scale: float, seed: int, preset: IdPreset, violation: str) -> dict:
-    """Track the test reference at ``scale``; MSE (rad², mean over joints) motor- and joint-side."""
+def track(
+    system,
+    plant,
+    model,
+    scale: float,
+    seed: int,
+    preset: IdPreset,
+    violation: str,
+    threshold: float | None = None,
+) -> dict:
+    """Track the test reference at ``scale``; MSE (rad², mean over joints) motor- and joint-side.
+    ``threshold``: ``model`` is an ensemble (:class:`learners.ensemble.EnsembleDynamics`) and an
+    :class:`~hil_emulator.supervisor.UncertaintySupervisor` with this threshold holds the position
+    (PD) once its spread passes it; ``fallback_s`` is the time spent in the fallback."""
+    from hil_emulator.controllers import WAM_KD, WAM_KP
     from hil_emulator.emulator import run_episode
+    from hil_emulator.supervisor import UncertaintySupervisor
 
     ref = reference("test", scale)
     hw = _hardware(system, 1000 + seed, violation)
+    ctl = _controller(model, hw, ref)
+    if threshold is not None:
+        ctl = UncertaintySupervisor(ctl, model, threshold, hw.actuator.law, "hold", WAM_KP, WAM_KD)
     res = run_episode(
         system,
-        _controller(model, hw, ref),
+        ctl,
         hw,
         preset.eval_s,
         plant_model=plant,
@@ -216,6 +239,9 @@ def track(system, plant, model, scale: float, seed: int, preset: IdPreset, viola
         out["mse_motor"] = out["mse_joint"]
     if res.stop_reason is not None:  # a safety stop counts as a failed run (MSE over what ran)
         out["mse_joint_note"] = "safety stop"
+    if threshold is not None:
+        trips = [k for k, kind, _ in res.events if kind == "supervisor_fallback"]
+        out["fallback_s"] = (res.ticks - trips[0]) * 2e-3 if trips else 0.0
     return out
 
 
@@ -297,6 +323,7 @@ def run(
         sub = {k: v[:: preset.train_stride] for k, v in train.items()}
         log(f"{violation}: collected {info['recorded_s']:.0f} s, {len(train['q'])} train samples")
         fitted: dict = {"analytic": [plant]}
+        supervised: dict = {}  # name: (ensemble, threshold)
         if "sysid" in models:
             fitted["sysid"] = [fit_sysid("wam4", train, joint_weights="std").dynamics(0)]
         if "ffnn" in models:
@@ -321,6 +348,10 @@ def run(
                 batch_size=preset.batch_size,
             )
             fitted["delan"] = [dl.dynamics(k) for k in range(preset.model_seeds)]  # the Warp path
+            if preset.model_seeds >= 2:  # the seeds as one ensemble, and supervised by its spread
+                ens = EnsembleDynamics(dl, tau_scale=np.std(train["tau"], axis=0))
+                fitted["delan-ensemble"] = [ens]
+                supervised["delan-supervised"] = (ens, uncertainty_threshold(ens, sub, SUPERVISOR_QUANTILE))
         t_fit = time.perf_counter() - t0
         log(f"{violation}: models fitted ({t_fit:.0f} s incl. collection)")
         fit = {m: _stats([tau_nmse(x, test, PASSIVE_VAR_FLOOR) for x in ms]) for m, ms in fitted.items()}
@@ -328,11 +359,13 @@ def run(
         steps.start(f"{violation}: track")
         res: dict = {}
         t0 = time.perf_counter()
-        for m, ms in fitted.items():
+        entries = {m: (ms, None) for m, ms in fitted.items()}
+        entries.update({m: ([ens], thr) for m, (ens, thr) in supervised.items()})
+        for m, (ms, thr) in entries.items():
             res[m] = {}
             for scale in preset.scales:
                 runs = [
-                    track(system, plant, ms[s % len(ms)], scale, s, preset, violation)
+                    track(system, plant, ms[s % len(ms)], scale, s, preset, violation, thr)
                     for s in range(preset.seeds)
                 ]
                 res[m][f"{scale:g}x"] = {
@@ -344,6 +377,9 @@ def run(
                     "latency_p50_us": float(np.median([r["latency_p50_us"] for r in runs])),
                     "deadline_misses": sum(r["deadline_misses"] for r in runs),
                 }
+                if thr is not None:
+                    res[m][f"{scale:g}x"]["fallback_s"] = _stats([r["fallback_s"] for r in runs])
+                    res[m][f"{scale:g}x"]["threshold"] = thr
             log(
                 f"{violation}/{m}: "
                 + ", ".join(f"{k} {v['mse_motor']['mean']:.2e}" for k, v in res[m].items())
@@ -360,6 +396,8 @@ def run(
             }
             if "ffnn" in fitted:
                 metrics["latency"]["ffnn"] = step_latency(fitted["ffnn"][0], n_lat)
+            if "delan-ensemble" in fitted:
+                metrics["latency"]["delan-ensemble"] = step_latency(fitted["delan-ensemble"][0], n_lat)
     metrics["findings"] = findings(metrics)
     metrics["timings_s"]["total"] = time.perf_counter() - t_start
     write_text_atomic(out / "metrics.json", json.dumps(metrics, indent=2, default=float))

@@ -72,7 +72,8 @@ _LAZY = {  # submodule: the names it exports, imported on first access
     "models": ("load_model", "resolve_model"),
     "pipeline": ("mcap_to_dataset", "save_mcap_dataset"),
     "plant": ("Plant",),
-    "protocol": ("Block", "Controller"),
+    "protocol": ("Block", "Controller", "ReportingController"),
+    "supervisor": ("UncertaintySupervisor",),
 }
 _ORIGIN = {name: module for module, names in _LAZY.items() for name in names}
 

@@ -47,6 +47,8 @@ from hil_emulator.mcap_io import LENIENT_SCHEMAS, TICK_NS, TOPIC_SCHEMAS, McapMe
 from hil_emulator.mcap_writer import McapLogWriter
 from hil_emulator.models import load_model, resolve_model  # noqa: F401 - re-exported
 from hil_emulator.protocol import Ports
+from hil_emulator.supervisor import UncertaintySupervisor
+from hil_emulator.supervisor import supervise as supervised
 from sim.errors import DelanError, InterruptedRunError
 
 LATENCY_SEED_OFFSET = 2  # the latency model's generator: run seed + 2 (encoder: seed, sensor link: seed + 1)
@@ -54,6 +56,31 @@ REPLAY_POLICY = "log"  # the deadline policy of a replay whose recording names n
 
 
 # ---------------------------------------------------------------------------------------------- record
+
+
+def build_controller(
+    system,
+    controller_kind: str,
+    model_spec: str,
+    hardware: Hardware,
+    seed_index: int | None = None,
+    ensemble: bool = False,
+    supervise: float | None = None,
+    fallback: str = "hold",
+) -> tuple[object, dict[str, str]]:
+    """The controller of ``delan hil record|replay`` and the run-metadata entries that describe it:
+    ``controller_kind`` on the model ``model_spec`` (:func:`hil_emulator.models.load_model`: seed
+    ``seed_index`` of a checkpoint, or with ``ensemble`` the mean of all its seeds) and, with
+    ``supervise`` (a threshold on the ensemble's uncertainty), under the uncertainty supervisor with
+    that ``fallback`` (:func:`hil_emulator.supervisor.supervise`)."""
+    model, meta = load_model(model_spec, system, seed_index, ensemble)
+    controller = make_controller(controller_kind, model, hardware, system.name)
+    if supervise is not None:
+        if not ensemble:
+            raise HilConfigError("the supervisor watches an ensemble: give --ensemble with --supervise")
+        controller = supervised(controller, model, hardware.actuator.law, supervise, fallback)
+        meta = {**meta, "supervisor_threshold": repr(float(supervise)), "supervisor_fallback": fallback}
+    return controller, meta
 
 
 def record(
@@ -71,12 +98,17 @@ def record(
     latency: LatencyModel | None = None,
     deadline_ns: int = TICK_NS,
     seed_index: int | None = None,
+    ensemble: bool = False,
+    supervise: float | None = None,
+    fallback: str = "hold",
 ) -> tuple[EpisodeResult, dict]:
     """Closed-loop episode recorded to ``out_path``; returns the result and its one-line summary dict.
 
     ``model_spec`` names the controller's model (:func:`hil_emulator.models.load_model`; a
-    checkpoint's seed ``seed_index``); ``clock`` ("virtual" or "wall") and ``latency`` (default: the
-    fixed :data:`~hil_emulator.clock.DEFAULT_LATENCY_NS`, generator seeded ``seed + 2``) make the
+    checkpoint's seed ``seed_index``, or its seeds' ``ensemble``; ``supervise``, ``fallback``: the
+    uncertainty supervisor, :func:`build_controller`); ``clock`` ("virtual" or "wall") and
+    ``latency`` (default: the fixed :data:`~hil_emulator.clock.DEFAULT_LATENCY_NS`, generator seeded
+    ``seed + 2``) make the
     controller's clock; ``deadline_ns`` and ``deadline_policy`` its deadline. The recording is written
     under ``<out_path>.tmp`` and renamed into place when it is finished; it holds the run's settings
     (metadata ``run``: system, controller, model, clock, latency model, deadline, hardware) and its
@@ -86,11 +118,13 @@ def record(
     :class:`~sim.errors.InterruptedRunError` is raised.
     """
     hw = hardware or default_hardware(system, seed=seed)
-    model, model_meta = load_model(model_spec, system, seed_index)
-    controller = make_controller(controller_kind, model, hw, system.name)
+    controller, model_meta = build_controller(
+        system, controller_kind, model_spec, hw, seed_index, ensemble, supervise, fallback
+    )
     lat = latency if latency is not None else LatencyModel(seed=seed + LATENCY_SEED_OFFSET)
     ctl_clock = ControllerClock(clock, lat)
-    q0 = _start(system, controller, hw)
+    base = controller.controller if isinstance(controller, UncertaintySupervisor) else controller
+    q0 = _start(system, base, hw)
     meta = {
         "run": {
             "system": system.name,
@@ -136,7 +170,10 @@ def record(
         if controller_kind == "energy":
             summary.update(result.swing_up())
         elif controller_kind == "id":
-            summary.update(result.tracking(controller.reference))
+            summary.update(result.tracking(base.reference))
+        if base is not controller:  # supervised: how long the fallback ran
+            trips = [k for k, kind, _ in result.events if kind == "supervisor_fallback"]
+            summary["supervisor_fallback_s"] = (result.ticks - trips[0]) * TICK_NS * 1e-9 if trips else 0.0
         summary.update(result.summary())
         writer.add_metadata("result", {k: json_value(v) for k, v in summary.items()})
     summary["out"] = str(out_path)

@@ -42,7 +42,14 @@ from hil_emulator.errors import HilConfigError
 from hil_emulator.mcap_io import TICK_NS
 from hil_emulator.mcap_writer import McapLogWriter, json_floats
 from hil_emulator.plant import Plant
-from hil_emulator.protocol import Block, Ports, check_block, check_controller, check_wiring
+from hil_emulator.protocol import (
+    Block,
+    Ports,
+    ReportingController,
+    check_block,
+    check_controller,
+    check_wiring,
+)
 from sim.rigid_body import rigid_body_model
 
 DEADLINE_POLICIES = ("hold", "skip", "log")
@@ -116,8 +123,10 @@ class ControllerStage:
     ``skipped`` (a call skipped after a late result), ``u`` ``[m]`` / ``tau_des`` ``[n]`` (the last
     computed command), ``u_hold`` ``[m]`` (the command for the actuator), ``miss`` (this call's result
     was late), ``duration_ns`` / ``modelled_ns`` / ``measured_ns`` (this call's times, 0 when not
-    called). ``deadline_ns`` (default one tick) and ``policy`` in :data:`DEADLINE_POLICIES` (see the
-    module docstring); ``m`` actuated joints, ``n`` joints.
+    called), and from a :class:`~hil_emulator.protocol.ReportingController`'s ``report()`` after the
+    call: ``uncertainty`` (float, None for other controllers or when not called), ``fallback`` (bool)
+    and ``events`` (``[(kind, detail)]``). ``deadline_ns`` (default one tick) and ``policy`` in
+    :data:`DEADLINE_POLICIES` (see the module docstring); ``m`` actuated joints, ``n`` joints.
     """
 
     inputs: ClassVar[tuple[str, ...]] = ("delivered", "stamp_ns", "y")
@@ -131,6 +140,9 @@ class ControllerStage:
         "duration_ns",
         "modelled_ns",
         "measured_ns",
+        "uncertainty",
+        "fallback",
+        "events",
     )
 
     def __init__(
@@ -148,6 +160,7 @@ class ControllerStage:
         if not (isinstance(deadline_ns, int) and deadline_ns > 0):
             raise HilConfigError(f"deadline must be a positive number of ns, got {deadline_ns!r}")
         self.controller = check_controller(controller)
+        self.reporting = isinstance(controller, ReportingController)
         self.clock = clock if clock is not None else ControllerClock()
         self.m, self.n, self.deadline_ns, self.policy = m, n, deadline_ns, policy
         self.state: ControllerStageState
@@ -189,11 +202,18 @@ class ControllerStage:
                 st.skip_next = self.policy == "skip"
         else:
             st.u_hold = st.u
-        return self._ports(True, False, miss, t["duration_ns"], t["modelled_ns"], measured)
+        ports = self._ports(True, False, miss, t["duration_ns"], t["modelled_ns"], measured)
+        if self.reporting:
+            rep = self.controller.report()
+            ports.update(uncertainty=rep["uncertainty"], fallback=rep["fallback"], events=rep["events"])
+        return ports
 
     def _ports(self, called, skipped, miss, duration, modelled, measured) -> dict[str, Any]:
         st = self.state
         return {
+            "uncertainty": None,
+            "fallback": False,
+            "events": [],
             "called": called,
             "skipped": skipped,
             "u": st.u,
@@ -214,7 +234,8 @@ class ControllerStage:
 
 
 class TopicLog:
-    """The loop's topics: ``/truth``, ``/sensors``, ``/command``, ``/controller/timing``, ``/events`` to
+    """The loop's topics: ``/truth``, ``/sensors``, ``/command``, ``/controller/timing``,
+    ``/controller/uncertainty`` (reporting controllers), ``/events`` to
     an optional :class:`~hil_emulator.mcap_writer.McapLogWriter` (compact JSON, the schemas of
     :data:`~hil_emulator.mcap_io.TOPIC_SCHEMAS`); events are also kept in ``events`` as
     ``(tick, kind, detail)``."""
@@ -250,6 +271,13 @@ class TopicLog:
                 log_time,
                 f'{{"tick":{k},"u":{jf(c["u"].tolist())},"tau_des":{jf(c["tau_des"].tolist())}}}',
             )
+            if c["uncertainty"] is not None:
+                self.writer.write_json(
+                    "/controller/uncertainty",
+                    log_time,
+                    f'{{"tick":{k},"uncertainty":{json_floats([c["uncertainty"]])[1:-1]},'
+                    f'"fallback":{"true" if c["fallback"] else "false"}}}',
+                )
             self.writer.write_json(
                 "/controller/timing",
                 log_time,
@@ -334,6 +362,8 @@ def run_tick(loop: Loop, k: int, log_time: int, plant: dict) -> Tick:
         log.event(k, log_time, "deadline_skip", "controller call skipped after a late result")
     if c["called"]:
         log.controller(k, log_time, c)
+        for kind, detail in c["events"]:
+            log.event(k, log_time, kind, detail)
         if c["miss"]:
             log.event(
                 k,

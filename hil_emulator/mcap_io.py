@@ -151,6 +151,21 @@ TOPIC_SCHEMAS: dict[str, tuple[str, dict]] = {
             ("tick", "duration_ns", "deadline_miss"),  # older recordings have no modelled/measured
         ),
     ),
+    "/controller/uncertainty": (
+        "delan.hil.ControllerUncertainty",
+        _obj(
+            "ControllerUncertainty",
+            {
+                "tick": _TICK,
+                "uncertainty": {
+                    "type": "number",
+                    "description": "the model ensemble's spread at the call's state (max over joints of "
+                    "the seeds' tau std / tau scale)",
+                },
+                "fallback": {"type": "boolean", "description": "the supervisor's fallback is engaged"},
+            },
+        ),
+    ),
     "/events": (
         "delan.hil.Event",
         _obj(

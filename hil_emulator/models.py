@@ -13,6 +13,7 @@ checkpoint imports torch (learners); nothing else here does.
 from __future__ import annotations
 
 import importlib
+import json
 from pathlib import Path
 
 from hil_emulator.errors import HilConfigError, ModelMismatchError
@@ -33,11 +34,15 @@ def checkpoint_path(spec: str) -> Path | None:
     return None
 
 
-def load_model(spec: str, system, seed_index: int | None = None) -> tuple[object, dict[str, str]]:
+def load_model(
+    spec: str, system, seed_index: int | None = None, ensemble: bool = False
+) -> tuple[object, dict[str, str]]:
     """The controller's DynamicsModel for ``spec`` (module docstring) on ``system`` (a
     :class:`sim.newton_system.NewtonSystem`), and the run-metadata entries that describe it.
 
-    ``seed_index`` (checkpoints only; default 0) picks the seed of a stacked checkpoint. Raises
+    ``seed_index`` (checkpoints only; default 0) picks the seed of a stacked checkpoint;
+    ``ensemble`` (checkpoints of two or more seeds) takes all of them instead, as the mean of the
+    seeds with their spread (:class:`learners.ensemble.EnsembleDynamics`). Raises
     HilConfigError for an unknown spec or a seed index without a checkpoint, ModelMismatchError for a
     checkpoint of another system, other number of joints or without that seed, and the learners'
     CheckpointError for a missing or corrupt checkpoint file.
@@ -45,8 +50,12 @@ def load_model(spec: str, system, seed_index: int | None = None) -> tuple[object
     ckpt = checkpoint_path(spec)
     if seed_index is not None and ckpt is None:
         raise HilConfigError(f"a seed index selects a seed of a checkpoint model, and {spec!r} is none")
+    if ensemble and (ckpt is None or seed_index is not None):
+        raise HilConfigError(
+            "an ensemble is the seeds of a checkpoint model: give a checkpoint --model and no seed index"
+        )
     if ckpt is not None:
-        return _checkpoint_model(ckpt, system, 0 if seed_index is None else seed_index)
+        return _checkpoint_model(ckpt, system, 0 if seed_index is None else seed_index, ensemble)
     meta = {"model": spec}
     if spec == "analytic":
         return system.analytic() or rigid_body_model(system), meta
@@ -69,7 +78,9 @@ def resolve_model(spec: str, system, seed_index: int | None = None):
     return load_model(spec, system, seed_index)[0]
 
 
-def _checkpoint_model(path: Path, system, seed_index: int) -> tuple[object, dict[str, str]]:
+def _checkpoint_model(
+    path: Path, system, seed_index: int, ensemble: bool = False
+) -> tuple[object, dict[str, str]]:
     from learners.training import load_trained  # torch: only for a checkpoint
 
     stacked, ck = load_trained(path)
@@ -93,4 +104,11 @@ def _checkpoint_model(path: Path, system, seed_index: int) -> tuple[object, dict
         "model_seed": str(seeds[seed_index]) if seed_index < len(seeds) else "?",
         "model_epochs": str(ck.get("epoch", "?")),
     }
+    if ensemble:
+        from learners.ensemble import EnsembleDynamics
+
+        if stacked.S < 2:
+            raise ModelMismatchError(f"checkpoint {path} holds {stacked.S} seed: an ensemble needs 2 or more")
+        meta.update(model_seed_index="all", model_seed=json.dumps(seeds), model_ensemble=str(stacked.S))
+        return EnsembleDynamics(stacked), meta
     return stacked.dynamics(seed_index), meta

@@ -20,7 +20,9 @@ not happen in a tick is a boolean port (``delivered``, ``called``, ``miss``), ne
 ``step(stamp_ns, q) -> (u, tau_des)`` for one delivered sensor sample (time stamp in ns, measured
 positions ``[n]``): the command ``u [m]`` of the actuated joints and the desired generalised force
 ``tau_des [n]``. A controller is deterministic: the same sample sequence after ``reset`` gives the
-same commands, bit for bit (that is what replay checks).
+same commands, bit for bit (that is what replay checks). A **reporting controller** also has
+``report()`` (:class:`ReportingController`): what the last call found (a model uncertainty, a fallback,
+events), logged by the loop.
 """
 
 from __future__ import annotations
@@ -55,6 +57,16 @@ class Controller(Protocol):
     def reset(self) -> None: ...
 
     def step(self, stamp_ns: int, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]: ...
+
+
+@runtime_checkable
+class ReportingController(Controller, Protocol):
+    """A controller that also reports on each call (e.g. the supervisor of
+    :mod:`hil_emulator.supervisor`): ``report()`` gives ``{"uncertainty": float | None, "fallback":
+    bool, "events": [(kind, detail)]}``, read by the loop after every ``step``
+    (``/controller/uncertainty``, ``/events``)."""
+
+    def report(self) -> dict[str, Any]: ...
 
 
 def check_block(block: object, role: str) -> Block:

@@ -30,6 +30,7 @@ from learners.metrics import (
     summarize,
 )
 from learners.models.base import StackedModel
+from sim.protocol import batched_terms_at
 
 
 def ensemble_stats(pred: dict[str, np.ndarray]) -> dict[str, dict[str, np.ndarray]]:
@@ -113,3 +114,105 @@ def ensemble_rollout(
         out[f"{k}_std"] = np.nanstd(x, axis=0) if np.isfinite(x).any() else np.full(x.shape[1:], np.nan)
     out["q_spread"] = np.sqrt((out["q_std"] ** 2).sum(-1))
     return out
+
+
+# ---------------------------------------------------------------------------------------------- in the loop
+class EnsembleDynamics:
+    """The mean over the seeds of a stacked model as a float64 numpy DynamicsModel, remembering the
+    seeds' spread of its last call: for controllers that act on the ensemble mean and a supervisor
+    that watches the spread (:class:`hil_emulator.supervisor.UncertaintySupervisor`).
+
+    Every protocol method returns the mean over seeds ``[B, ...]`` of the all-seeds view
+    (``model.dynamics()``: one Warp launch for all S seeds of a structured model) and sets
+    ``last_std`` (the std over seeds of the same result, ``[B, ...]``). The single-state methods
+    (:func:`sim.protocol.inverse_at`, ``terms_at``) set ``uncertainty``: the largest per-joint std of
+    tau over the seeds divided by ``tau_scale [n]`` (N m; default 1: unnormalised)."""
+
+    def __init__(self, model: StackedModel, tau_scale=None):
+        if model.S < 2:
+            raise ValueError(f"an ensemble needs at least 2 seeds, the model has {model.S}")
+        self.all = model.dynamics()
+        self.n_dof = model.n_dof
+        self.n_seeds = model.S
+        self.name = f"{model.name}-ensemble"
+        scale = np.ones(self.n_dof) if tau_scale is None else np.asarray(tau_scale, dtype=np.float64)
+        if scale.shape != (self.n_dof,) or not np.all(np.isfinite(scale) & (scale > 0)):
+            raise ValueError(f"tau_scale must be {self.n_dof} positive numbers, got {tau_scale!r}")
+        self.tau_scale = scale
+        self._inv_scale = (1.0 / scale).tolist()
+        self.last_std: np.ndarray | None = None
+        self.last_tau_std: np.ndarray | None = None
+        self.uncertainty = 0.0
+
+    def _mean(self, x) -> np.ndarray:
+        """Mean over the seed axis of ``x [S, ...]``; ``last_std`` its std."""
+        x = np.asarray(x, dtype=np.float64)
+        self.last_std = x.std(axis=0)
+        return x.mean(axis=0)
+
+    def _tau_uncertainty(self, tau_seeds: np.ndarray) -> float:
+        """max_j std_s(tau_j) / tau_scale_j of one state's ``[S, n]`` torques."""
+        return self._uncertainty_of(tau_seeds.std(axis=0))
+
+    def _uncertainty_of(self, std: np.ndarray) -> float:
+        """``uncertainty`` from one state's per-joint tau std ``[n]``."""
+        self.uncertainty = max(s * k for s, k in zip(std.tolist(), self._inv_scale, strict=True))
+        return self.uncertainty
+
+    def inverse(self, q, qd, qdd) -> np.ndarray:
+        out = self._mean(self.all.inverse(q, qd, qdd))
+        self.last_tau_std = self.last_std  # kept past the calls of other quantities (terms_at)
+        return out
+
+    def forward(self, q, qd, tau) -> np.ndarray:
+        return self._mean(self.all.forward(q, qd, tau))
+
+    def mass_matrix(self, q) -> np.ndarray:
+        return self._mean(self.all.mass_matrix(q))
+
+    def coriolis(self, q, qd) -> np.ndarray:
+        return self._mean(self.all.coriolis(q, qd))
+
+    def gravity(self, q) -> np.ndarray:
+        return self._mean(self.all.gravity(q))
+
+    def energy(self, q, qd) -> tuple[np.ndarray, np.ndarray]:
+        t, v = self.all.energy(q, qd)
+        return self._mean(t), self._mean(v)
+
+    def inverse_at(self, q: list[float], qd: list[float], qdd: list[float]) -> list[float]:
+        """The seeds' mean ``tau`` at one state (one all-seeds evaluation); sets ``uncertainty``."""
+        tau = np.asarray(self.all.inverse(np.array([q]), np.array([qd]), np.array([qdd])))[:, 0]
+        self._tau_uncertainty(tau)
+        return tau.mean(axis=0).tolist()
+
+    def terms_at(self, q, qd, qd_energy) -> tuple[list[list[float]], list[float], float, float]:
+        """The seeds' mean ``(A, b, T, V)`` at one state; ``uncertainty`` from the spread of ``b`` (the
+        torque at zero acceleration). One all-seeds evaluation where the view has ``terms`` (the Warp
+        view: A = H, T = 1/2 qd_e^T H qd_e is linear in H), else :func:`sim.protocol.batched_terms_at`
+        on the mean."""
+        terms = getattr(self.all, "terms", None)
+        if terms is None:
+            out = batched_terms_at(self, q, qd, qd_energy)
+            self._uncertainty_of(self.last_tau_std[0])  # b's row
+            return out
+        res = terms(np.array([q]), np.array([qd]))
+        b_seeds = res["tau"][:, 0]
+        self._tau_uncertainty(b_seeds)
+        h = res["H"][:, 0].mean(axis=0)
+        ve = np.asarray(qd_energy, dtype=np.float64)
+        t, v = float(0.5 * ve @ h @ ve), float(res["V"][:, 0].mean())
+        return h.tolist(), b_seeds.mean(axis=0).tolist(), t, v
+
+
+def uncertainty_threshold(ensemble: EnsembleDynamics, arrays: dict[str, np.ndarray], quantile: float = 0.99):
+    """The supervisor's threshold from in-domain data: the ``quantile`` of the ensemble's
+    single-state tau uncertainty (``EnsembleDynamics.uncertainty``) over the states of ``arrays``
+    (``q, qd, qdd`` ``[B, n]``), from one batched all-seeds evaluation."""
+    if not 0.0 < quantile < 1.0:
+        raise ValueError(f"quantile must be in (0, 1), got {quantile}")
+    tau = np.asarray(
+        ensemble.all.inverse(*(np.asarray(arrays[k], dtype=np.float64) for k in ("q", "qd", "qdd")))
+    )
+    u = (tau.std(axis=0) / ensemble.tau_scale).max(axis=-1)
+    return float(np.quantile(u, quantile))

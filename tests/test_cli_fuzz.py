@@ -138,6 +138,8 @@ COMMANDS: dict[str, tuple[list[str], dict[str, object]]] = {
             "--jitter-ns": Float(0, 2e6),
             "--max-miss-fraction": Float(0, 1),
             "--controller": "name",
+            "--supervise": Float(0, None, lo_open=True),
+            "--fallback": "name",
             "--plant": "name",
             "--deadline-policy": "name",
             "--model": "name",
@@ -146,7 +148,14 @@ COMMANDS: dict[str, tuple[list[str], dict[str, object]]] = {
     ),
     "hil-replay": (
         [*REPLAY, "--in", "{rec}", "--system", "furuta", "--out", "{out_mcap}"],
-        {"--max-miss-fraction": Float(0, 1), "--controller": "name", "--model": "name", "--system": "name"},
+        {
+            "--max-miss-fraction": Float(0, 1),
+            "--controller": "name",
+            "--model": "name",
+            "--system": "name",
+            "--supervise": Float(0, None, lo_open=True),
+            "--fallback": "name",
+        },
     ),
     "hil-salvage": (["hil", "salvage", "--in", "{rec}", "--out", "{out_mcap}"], {}),
     "hil-dataset": (

@@ -306,3 +306,31 @@ def test_cli_rejects_an_unknown_system():
         _energy_control(
             argparse.Namespace(systems="pendulum2", seeds=None, out="x", quick=True, no_progress=True)
         )
+
+
+def test_tiny_id_control_run_with_an_ensemble_reports_the_supervisor(tmp_path):
+    """With two DeLaN seeds the run also tracks with their ensemble mean and under the uncertainty
+    supervisor (threshold from the 1x training data), and reports the time spent in the fallback."""
+    preset = idc.IdPreset(
+        "tiny",
+        collect_s=4.0,
+        eval_s=1.0,
+        seeds=1,
+        model_seeds=2,
+        epochs={"ffnn": 2, "delan": 2},
+        width=16,
+        scales=(1.0, 2.0),
+        violations=("none",),
+        latency_steps=200,
+    )
+    idc.run(tmp_path, preset=preset, progress=False, models=("analytic", "delan"))
+    saved = json.loads((tmp_path / "metrics.json").read_text())
+    tr = saved["variants"]["none"]["tracking"]
+    assert set(tr) == {"analytic", "delan", "delan-ensemble", "delan-supervised"}
+    for r in tr["delan-supervised"].values():
+        _assert_stats_of_per_seed(r["fallback_s"], preset.seeds)
+        assert 0.0 <= r["fallback_s"]["mean"] <= preset.eval_s and r["threshold"] > 0
+    assert "fallback_s" not in tr["delan-ensemble"]["1x"]
+    _assert_step_latency(saved["latency"]["delan-ensemble"], preset.latency_steps)
+    report = (tmp_path / "report.md").read_text()
+    assert "Uncertainty supervisor" in report and "delan-supervised: time in fallback" in report
