@@ -20,6 +20,7 @@ MAX_ROLLOUT_SUBSTEPS = 1000
 DEFAULT_BEYOND = 2.0  # delan evaluate --ensemble: velocity / torque factor of the out-of-domain set
 MAX_BEYOND = 100.0
 BEYOND_SAMPLES = 10_000  # ... and its size
+ENSEMBLE_QUANTITIES = ("tau", "qdd")
 
 
 def _add_data_args(p) -> None:
@@ -279,11 +280,12 @@ def _evaluate(args) -> int:
 
 
 def _ensemble(model, arrays: dict, system_name: str, meta: dict | None, args) -> dict:
-    """The seeds as an ensemble (learners.ensemble): tau's spread-error calibration on the evaluated
-    set, on a set past the data's uniform box by ``--beyond`` (velocities, and accelerations or
-    torques as the data set sampled them; ``meta``: the ``--data`` set's, None for the built-in sets)
-    and on both together ("mixed": does the spread find the far states' errors?), the last two in the
-    evaluated set's unit (its tau variance); the per-state statistics to ``--ensemble-npz``."""
+    """The seeds as an ensemble (learners.ensemble): the spread-error calibration of tau (the inverse
+    model) and of qdd (the forward model) on the evaluated set, on a set past the data's uniform box
+    by ``--beyond`` (velocities, and accelerations or torques as the data set sampled them; ``meta``:
+    the ``--data`` set's, None for the built-in sets) and on both together ("mixed": does the spread
+    find the far states' errors?), the last two in the evaluated set's unit (the quantity's variance
+    on it); the per-state statistics to ``--ensemble-npz``."""
     import sim
     from experiments.model_prediction import UNIFORM_QDD_LIMITS
     from learners.ensemble import ensemble_stats, evaluate_ensemble
@@ -298,11 +300,21 @@ def _ensemble(model, arrays: dict, system_name: str, meta: dict | None, args) ->
     floor = 0.0 if all(system.actuated) else PASSIVE_VAR_FLOOR
     far = generators.uniform(system, BEYOND_SAMPLES, seed=1, qdd_limits=qdd_limits, beyond=args.beyond).arrays
     both = {k: np.concatenate([arrays[k], far[k]]) for k in ("q", "qd", "qdd", "tau")}
-    pred = seed_predictions(model, arrays)
-    scale = floored_variance(np.asarray(arrays["tau"], dtype=np.float64), floor)  # the domain's unit
-    res = {"in_domain": evaluate_ensemble(model, arrays, rel_floor=floor, pred=pred)}
-    res["beyond"] = {"factor": args.beyond, **evaluate_ensemble(model, far, rel_floor=floor, scale=scale)}
-    res["mixed"] = evaluate_ensemble(model, both, rel_floor=floor, scale=scale)
+    pred = {"in_domain": seed_predictions(model, arrays), "beyond": seed_predictions(model, far)}
+    pred["mixed"] = {
+        k: np.concatenate([pred["in_domain"][k], pred["beyond"][k]], axis=1) for k in pred["beyond"]
+    }
+    sets = {"in_domain": arrays, "beyond": far, "mixed": both}
+    res: dict = {"beyond_factor": args.beyond}
+    for quantity in ENSEMBLE_QUANTITIES:  # the inverse model's torque and the forward model's acceleration
+        scale = floored_variance(np.asarray(arrays[quantity], dtype=np.float64), floor)  # the domain's unit
+        res[quantity] = {
+            name: evaluate_ensemble(
+                model, data, quantity, floor, pred=pred[name], scale=None if name == "in_domain" else scale
+            )
+            for name, data in sets.items()
+        }
+    pred = pred["in_domain"]
     if args.ensemble_npz:
         stats = ensemble_stats(pred)
         with atomic_write(args.ensemble_npz) as f:

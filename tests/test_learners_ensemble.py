@@ -187,13 +187,17 @@ def test_evaluate_ensemble_cli_writes_calibration_and_the_per_state_statistics(c
         "--ensemble-npz", npz, "--out", out,
     )  # fmt: skip
     assert res.rc == 0, res.err_lines
-    ens = json.loads(out.read_text())["ensemble"]
-    assert set(ens) == {"in_domain", "beyond", "mixed"} and ens["beyond"]["factor"] == 2.0
-    for block in ens.values():
-        assert 0.0 <= block["auroc"] <= 1.0 and block["seeds"] == 3 and sum(block["reliability"]["count"]) > 0
-    # a trained ensemble disagrees more away from its data (measured ~10x at these sizes)
-    assert ens["beyond"]["mean_spread"] > OOD_SPREAD_RATIO * ens["in_domain"]["mean_spread"]
-    assert ens["beyond"]["mean_error"] > ens["in_domain"]["mean_error"]
+    report = json.loads(out.read_text())["ensemble"]
+    assert set(report) == {"beyond_factor", "tau", "qdd"} and report["beyond_factor"] == 2.0
+    for quantity in ("tau", "qdd"):
+        ens = report[quantity]
+        assert set(ens) == {"in_domain", "beyond", "mixed"}
+        for block in ens.values():
+            assert block["quantity"] == quantity and block["seeds"] == 3
+            assert 0.0 <= block["auroc"] <= 1.0 and sum(block["reliability"]["count"]) > 0
+        # a trained ensemble disagrees more away from its data (measured ~10x at these sizes)
+        assert ens["beyond"]["mean_spread"] > OOD_SPREAD_RATIO * ens["in_domain"]["mean_spread"]
+        assert ens["beyond"]["mean_error"] > ens["in_domain"]["mean_error"]
     model, _ = load_trained(trained["ckpt"])
     stats = ensemble_stats(seed_predictions(model, load_dataset(trained["data"]).arrays))
     with np.load(npz) as f:
