@@ -335,9 +335,8 @@ def id_report(metrics: dict) -> str:
             "| model | wall p50 (µs) | wall p99 (µs) | CPU p50 (µs) | CPU p99 (µs) |",
             "|---|---|---|---|---|",
         ]
-        for m in ("analytic", "ffnn", "delan"):
-            if m in lat:
-                x = lat[m]
+        for m, x in lat.items():
+            if m != "deadline_us":
                 lines.append(
                     f"| {m} | {x['wall_p50_us']:.0f} | {x['wall_p99_us']:.0f} | {x['cpu_p50_us']:.0f} "
                     f"| {x['cpu_p99_us']:.0f} |"

@@ -334,3 +334,4 @@ def test_tiny_id_control_run_with_an_ensemble_reports_the_supervisor(tmp_path):
     _assert_step_latency(saved["latency"]["delan-ensemble"], preset.latency_steps)
     report = (tmp_path / "report.md").read_text()
     assert "Uncertainty supervisor" in report and "delan-supervised: time in fallback" in report
+    assert "| delan-ensemble | " in report.split("## Controller-step latency")[1]
