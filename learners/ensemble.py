@@ -18,6 +18,8 @@ Units: SI (N m, rad/s², J); spreads and errors of normalised quantities are dim
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 
 from learners.metrics import (
@@ -50,16 +52,33 @@ def ensemble_stats(pred: dict[str, np.ndarray]) -> dict[str, dict[str, np.ndarra
     return out
 
 
+def _finite_seeds(pred: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``pred [S, B, n]`` with the seeds whose prediction of a state is not finite masked (NaN), and
+    ``[B]``: whether at least two seeds predict the state (a spread is defined)."""
+    finite = np.isfinite(pred).all(-1)
+    return np.where(finite[..., None], pred, np.nan), finite.sum(axis=0) >= 2
+
+
 def sample_spread(pred: np.ndarray, scale: np.ndarray) -> np.ndarray:
-    """``[B]``: the ensemble variance of ``pred [S, B, n]`` over seeds, per joint divided by
-    ``scale [n]`` (the target's variance), averaged over joints (NaN if a seed is not finite)."""
-    return (np.var(pred, axis=0) / scale).mean(-1)
+    """``[B]``: the ensemble variance of ``pred [S, B, n]`` over the seeds that predict the state (a
+    black-box forward map may be undefined for some), per joint divided by ``scale [n]`` (the target's
+    variance), averaged over joints; NaN where fewer than two seeds predict it."""
+    x, ok = _finite_seeds(pred)
+    with np.errstate(invalid="ignore", divide="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN states: NaN, masked below
+        var = (np.nanvar(x, axis=0) / scale).mean(-1)
+    return np.where(ok, var, np.nan)
 
 
 def sample_error(pred: np.ndarray, target: np.ndarray, scale: np.ndarray) -> np.ndarray:
-    """``[B]``: the squared error of the ensemble mean of ``pred [S, B, n]`` against ``target [B, n]``,
-    per joint divided by ``scale [n]``, averaged over joints (its mean is the ensemble mean's nMSE)."""
-    return ((pred.mean(axis=0) - target) ** 2 / scale).mean(-1)
+    """``[B]``: the squared error of the ensemble mean (over the seeds that predict the state) of
+    ``pred [S, B, n]`` against ``target [B, n]``, per joint divided by ``scale [n]``, averaged over
+    joints (its mean is the ensemble mean's nMSE); NaN where fewer than two seeds predict it."""
+    x, ok = _finite_seeds(pred)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        err = ((np.nanmean(x, axis=0) - target) ** 2 / scale).mean(-1)
+    return np.where(ok, err, np.nan)
 
 
 def evaluate_ensemble(
@@ -88,12 +107,13 @@ def evaluate_ensemble(
     p = pred[quantity]
     spread, error = sample_spread(p, scale), sample_error(p, target, scale)
     finite = np.isfinite(p).all(-1)
+    defined = np.isfinite(spread) & np.isfinite(error)
     return {
         "quantity": quantity,
         "seeds": int(model.S),
         "scale": scale.tolist(),
         **calibration(spread, error, fraction, bins),
-        "ensemble_error": float(np.nanmean(np.where(np.isfinite(spread), error, np.nan))),
+        "ensemble_error": float(error[defined].mean()) if defined.any() else float("nan"),
         "seed_nmse": summarize(nmse(np.nan_to_num(p), target, finite, rel_floor)),
     }
 

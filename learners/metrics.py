@@ -302,7 +302,7 @@ def reliability(spread: np.ndarray, error: np.ndarray, bins: int = 10) -> dict[s
     when both are the same kind of quantity, e.g. variances)."""
     s, e = np.asarray(spread, dtype=np.float64), np.asarray(error, dtype=np.float64)
     order = np.argsort(s, kind="stable")
-    parts = [p for p in np.array_split(order, min(bins, s.size)) if p.size]
+    parts = [p for p in np.array_split(order, min(bins, s.size)) if p.size] if s.size else []
     return {
         "spread_mean": [float(s[p].mean()) for p in parts],
         "error_mean": [float(e[p].mean()) for p in parts],
@@ -313,21 +313,22 @@ def reliability(spread: np.ndarray, error: np.ndarray, bins: int = 10) -> dict[s
 def calibration(spread: np.ndarray, error: np.ndarray, fraction: float = 0.1, bins: int = 10) -> dict:
     """Spread-error calibration of an ensemble over B samples: ``spearman``, ``auroc`` (of the spread
     for the top ``fraction`` errors), ``reliability`` (:func:`reliability`), and the mean spread and
-    error; samples with a non-finite spread or error are left out and counted (``invalid``)."""
+    error; samples with a non-finite spread or error are left out and counted (``invalid``); with
+    fewer than 2 finite samples every statistic is NaN."""
     s, e = np.asarray(spread, dtype=np.float64), np.asarray(error, dtype=np.float64)
     if s.shape != e.shape or s.ndim != 1:
         raise ValueError(f"spread and error must be [B] arrays of one shape, got {s.shape} and {e.shape}")
     ok = np.isfinite(s) & np.isfinite(e)
     s, e = s[ok], e[ok]
-    if s.size < 2:
-        raise ValueError(f"calibration needs at least 2 finite samples, got {s.size}")
+    ok_n = s.size >= 2  # fewer: e.g. a black-box forward map undefined everywhere (a result)
+    nan = float("nan")
     return {
         "samples": int(s.size),
         "invalid": int((~ok).sum()),
-        "spearman": spearman(s, e),
-        "auroc": auroc(s, top_fraction(e, fraction)),
+        "spearman": spearman(s, e) if ok_n else nan,
+        "auroc": auroc(s, top_fraction(e, fraction)) if ok_n else nan,
         "top_fraction": fraction,
-        "mean_spread": float(s.mean()),
-        "mean_error": float(e.mean()),
+        "mean_spread": float(s.mean()) if ok_n else nan,
+        "mean_error": float(e.mean()) if ok_n else nan,
         "reliability": reliability(s, e, bins),
     }

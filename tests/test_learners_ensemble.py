@@ -91,6 +91,8 @@ def test_calibration_of_a_spread_that_is_the_errors_scale():
 def test_calibration_leaves_out_non_finite_samples_and_refuses_bad_shapes():
     res = calibration(np.array([0.1, np.nan, 0.3, 0.2]), np.array([1.0, 2.0, np.inf, 0.5]))
     assert res["samples"] == 2 and res["invalid"] == 2
+    undefined = calibration(np.full(5, np.nan), np.ones(5))  # e.g. a forward map undefined everywhere
+    assert undefined["samples"] == 0 and undefined["invalid"] == 5 and np.isnan(undefined["auroc"])
     with pytest.raises(ValueError, match="one shape"):
         calibration(np.zeros(3), np.zeros(4))
 
@@ -122,6 +124,20 @@ def test_spread_and_error_are_the_normalised_variance_and_the_ensemble_means_err
     target, scale = np.array([[1.0, 1.0]]), np.array([1.0, 4.0])
     assert sample_spread(pred, scale)[0] == pytest.approx((1.0 + 1.0 / 4.0) / 2.0, abs=EXACT)
     assert sample_error(pred, target, scale)[0] == pytest.approx((1.0 + 0.0) / 2.0, abs=EXACT)
+
+
+def test_spread_and_error_leave_out_the_seeds_that_do_not_predict_a_state():
+    """A black-box forward map may be undefined for some seeds at a state: the others make the
+    ensemble there; with fewer than two, the state has no spread."""
+    pred = np.array([[[1.0], [np.nan]], [[3.0], [2.0]], [[5.0], [4.0]]])  # S = 3, B = 2, n = 1
+    spread = sample_spread(pred, np.ones(1))
+    error = sample_error(pred, np.zeros((2, 1)), np.ones(1))
+    np.testing.assert_allclose(spread, [np.var([1.0, 3.0, 5.0]), np.var([2.0, 4.0])], rtol=EXACT)
+    np.testing.assert_allclose(error, [9.0, 9.0], rtol=EXACT)
+    lonely = np.array([[[1.0]], [[np.nan]]])
+    assert np.isnan(sample_spread(lonely, np.ones(1))[0]) and np.isnan(
+        sample_error(lonely, np.zeros((1, 1)), np.ones(1))[0]
+    )
 
 
 def test_identical_seeds_have_zero_spread():
