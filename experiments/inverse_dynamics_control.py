@@ -198,9 +198,10 @@ def track(
     ``threshold``: ``model`` is an ensemble (:class:`learners.ensemble.EnsembleDynamics`) and an
     :class:`~hil_emulator.supervisor.UncertaintySupervisor` with this threshold holds the position
     (PD) once its spread passes it; ``fallback_s`` is the time spent in the fallback."""
+    from hil_emulator.blocks import DT
     from hil_emulator.controllers import WAM_KD, WAM_KP
     from hil_emulator.emulator import run_episode
-    from hil_emulator.supervisor import UncertaintySupervisor
+    from hil_emulator.supervisor import UncertaintySupervisor, fallback_s
 
     ref = reference("test", scale)
     hw = _hardware(system, 1000 + seed, violation)
@@ -240,8 +241,7 @@ def track(
     if res.stop_reason is not None:  # a safety stop counts as a failed run (MSE over what ran)
         out["mse_joint_note"] = "safety stop"
     if threshold is not None:
-        trips = [k for k, kind, _ in res.events if kind == "supervisor_fallback"]
-        out["fallback_s"] = (res.ticks - trips[0]) * 2e-3 if trips else 0.0
+        out["fallback_s"] = fallback_s(res.events, res.ticks, DT)
     return out
 
 

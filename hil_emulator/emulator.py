@@ -47,7 +47,7 @@ from hil_emulator.mcap_io import LENIENT_SCHEMAS, TICK_NS, TOPIC_SCHEMAS, McapMe
 from hil_emulator.mcap_writer import McapLogWriter
 from hil_emulator.models import load_model, resolve_model  # noqa: F401 - re-exported
 from hil_emulator.protocol import Ports
-from hil_emulator.supervisor import UncertaintySupervisor
+from hil_emulator.supervisor import UncertaintySupervisor, fallback_s
 from hil_emulator.supervisor import supervise as supervised
 from sim.errors import DelanError, InterruptedRunError
 
@@ -172,8 +172,7 @@ def record(
         elif controller_kind == "id":
             summary.update(result.tracking(base.reference))
         if base is not controller:  # supervised: how long the fallback ran
-            trips = [k for k, kind, _ in result.events if kind == "supervisor_fallback"]
-            summary["supervisor_fallback_s"] = (result.ticks - trips[0]) * TICK_NS * 1e-9 if trips else 0.0
+            summary["supervisor_fallback_s"] = fallback_s(result.events, result.ticks, TICK_NS * 1e-9)
         summary.update(result.summary())
         writer.add_metadata("result", {k: json_value(v) for k, v in summary.items()})
     summary["out"] = str(out_path)

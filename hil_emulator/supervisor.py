@@ -27,6 +27,7 @@ from hil_emulator.blocks import MotorLaw, VelocityFilter
 from hil_emulator.errors import HilConfigError
 
 FALLBACKS = ("hold", "zero")
+FALLBACK_EVENT = "supervisor_fallback"  # the /events kind of the switch
 
 
 @dataclass
@@ -99,7 +100,7 @@ class UncertaintySupervisor:
                 st.engaged, st.q_hold = True, y
                 st.events.append(
                     (
-                        "supervisor_fallback",
+                        FALLBACK_EVENT,
                         f"model uncertainty {st.uncertainty:.4g} > {self.threshold:.4g} for {st.over} calls: "
                         f"{self.fallback}",
                     )
@@ -135,3 +136,10 @@ def supervise(
             "(use the zero fallback)"
         )
     return UncertaintySupervisor(controller, model, threshold, motor, fallback, kp, kd, persist)
+
+
+def fallback_s(events: list[tuple[int, str, str]], ticks: int, tick_s: float) -> float:
+    """Time (s) an episode of ``ticks`` ticks of ``tick_s`` spent in the supervisor's fallback, from its
+    ``events`` ``(tick, kind, detail)`` (the fallback latches at its first switch)."""
+    trips = [k for k, kind, _ in events if kind == FALLBACK_EVENT]
+    return (ticks - trips[0]) * tick_s if trips else 0.0

@@ -159,7 +159,6 @@ class EnsembleDynamics:
         if scale.shape != (self.n_dof,) or not np.all(np.isfinite(scale) & (scale > 0)):
             raise ValueError(f"tau_scale must be {self.n_dof} positive numbers, got {tau_scale!r}")
         self.tau_scale = scale
-        self._inv_scale = (1.0 / scale).tolist()
         self.last_std: np.ndarray | None = None
         self.last_tau_std: np.ndarray | None = None
         self.uncertainty = 0.0
@@ -170,13 +169,14 @@ class EnsembleDynamics:
         self.last_std = x.std(axis=0)
         return x.mean(axis=0)
 
-    def _tau_uncertainty(self, tau_seeds: np.ndarray) -> float:
-        """max_j std_s(tau_j) / tau_scale_j of one state's ``[S, n]`` torques."""
-        return self._uncertainty_of(tau_seeds.std(axis=0))
+    def uncertainties(self, tau_std: np.ndarray) -> np.ndarray:
+        """The uncertainty of states ``[...]`` from their per-joint tau std over seeds ``[..., n]``:
+        ``max_j std_j / tau_scale_j``."""
+        return (np.asarray(tau_std) / self.tau_scale).max(axis=-1)
 
-    def _uncertainty_of(self, std: np.ndarray) -> float:
-        """``uncertainty`` from one state's per-joint tau std ``[n]``."""
-        self.uncertainty = max(s * k for s, k in zip(std.tolist(), self._inv_scale, strict=True))
+    def _tau_uncertainty(self, tau_seeds: np.ndarray) -> float:
+        """``uncertainty`` of one state's ``[S, n]`` torques."""
+        self.uncertainty = float(self.uncertainties(tau_seeds.std(axis=0)))
         return self.uncertainty
 
     def inverse(self, q, qd, qdd) -> np.ndarray:
@@ -214,7 +214,7 @@ class EnsembleDynamics:
         terms = getattr(self.all, "terms", None)
         if terms is None:
             out = batched_terms_at(self, q, qd, qd_energy)
-            self._uncertainty_of(self.last_tau_std[0])  # b's row
+            self.uncertainty = float(self.uncertainties(self.last_tau_std[0]))  # b's row
             return out
         res = terms(np.array([q]), np.array([qd]))
         b_seeds = res["tau"][:, 0]
@@ -234,5 +234,5 @@ def uncertainty_threshold(ensemble: EnsembleDynamics, arrays: dict[str, np.ndarr
     tau = np.asarray(
         ensemble.all.inverse(*(np.asarray(arrays[k], dtype=np.float64) for k in ("q", "qd", "qdd")))
     )
-    u = (tau.std(axis=0) / ensemble.tau_scale).max(axis=-1)
+    u = ensemble.uncertainties(tau.std(axis=0))
     return float(np.quantile(u, quantile))
