@@ -50,6 +50,7 @@ LIMITS: dict[str, tuple[float, str]] = {
     "depth": (16, "layers"),
     "duration": (600.0, "s"),  # an HIL recording: ~0.2 GB at 2 DoF (see recording_bytes)
     "substeps": (100, "substeps"),
+    "episodes": (16_384, "episodes"),  # a fleet: traces of ~0.8 GB at 2 DoF and 10 s
 }
 MAX_DELAY_TICKS = 500  # sensor / actuator delay, ticks (1 s)
 # MCAP bytes per 2 ms tick, constant + per DoF: 800 at 2 DoF, ~1.3x the 626 measured for furuta

@@ -5,6 +5,7 @@
     delan hil replay --in F.mcap --controller energy --model analytic --out G.mcap
     delan hil salvage --in BROKEN.mcap --out OK.mcap
     delan hil dataset --in F.mcap --out F.npz
+    delan hil fleet --system furuta --controller energy --episodes 1024 --randomize R.toml --out DIR
 
 Each prints a one-line JSON summary as its last line. Unreadable input or a bad argument exits 2
 with one line naming the problem (``delan --debug ...`` or ``... --debug`` shows the traceback);
@@ -206,6 +207,48 @@ def _replay(args) -> int:
     return 0 if (result.identical or not args.require_identical) else 1
 
 
+def _fleet(args) -> int:
+    from experiments import cli_checks as C
+    from experiments.fleet import run_campaign
+
+    C.check_system("--system", args.system)
+    C.check_int("--episodes", args.episodes, minimum=1, limit="episodes", force=args.force)
+    C.check_float("--duration", args.duration, minimum=0.002, limit="duration", force=args.force)
+    C.check_seed("--seed", args.seed)
+    C.check_int("--seed-index", args.seed_index, minimum=0)
+    C.check_int("--reruns", args.reruns, minimum=0)
+    C.check_output_dir("--out", args.out)
+    summary = run_campaign(
+        args.system,
+        args.controller,
+        args.model,
+        args.episodes,
+        args.duration,
+        Path(args.out),
+        randomize=None if args.randomize is None else Path(args.randomize),
+        faults=None if args.faults is None else Path(args.faults),
+        seed=args.seed,
+        seed_index=args.seed_index,
+        reruns=args.reruns,
+        progress=not args.no_progress,
+    )
+    rate = summary["success"]
+    _print(
+        {
+            "system": summary["system"],
+            "controller": summary["controller"],
+            "model": summary.get("model"),
+            "episodes": summary["episodes"],
+            "success_rate": rate["rate"],
+            "success_wilson95": rate["wilson95"],
+            "fleet_wall_s": summary["fleet_wall_s"],
+            "episodes_per_s": summary["episodes_per_s"],
+            "out": args.out,
+        }
+    )
+    return 0
+
+
 def _salvage(args) -> int:
     from hil_emulator.mcap_salvage import salvage
 
@@ -354,6 +397,29 @@ def register(subparsers) -> None:
     max_miss(p2)
     common(p2)
     p2.set_defaults(func=_replay)
+
+    f = sub.add_parser(
+        "fleet", help="N randomised, fault-injected episodes stepped together; success rates with intervals"
+    )
+    f.add_argument("--system", required=True, help="furuta, cartpole, wam4, pendulum2 or a robot file")
+    f.add_argument("--controller", required=True, choices=_CONTROLLERS)
+    f.add_argument("--model", default="analytic", help=f"the controller's model: {_MODEL_HELP}")
+    seed_index(f)
+    f.add_argument("--episodes", type=int, default=64)
+    f.add_argument("--duration", type=float, default=10.0, help="seconds per episode")
+    f.add_argument("--randomize", default=None, help="randomisation TOML (hil_emulator.campaign)")
+    f.add_argument("--faults", default=None, help="fault-injection TOML ([[fault]] tables)")
+    f.add_argument("--seed", type=int, default=None, help="campaign seed (default: the file's, else 0)")
+    f.add_argument(
+        "--reruns", type=int, default=20, help="failed episodes re-run alone and recorded to MCAP (at most)"
+    )
+    f.add_argument(
+        "--out", required=True, help="output folder (episodes.csv, summary.json, report.md, mcap/)"
+    )
+    f.add_argument("--no-progress", action="store_true", help="no progress bar")
+    f.add_argument("--force", action="store_true", help="allow runs beyond the usual size limits")
+    common(f)
+    f.set_defaults(func=_fleet)
 
     s = sub.add_parser("salvage", help="recover every intact chunk of a broken MCAP")
     s.add_argument("--in", dest="input", required=True)

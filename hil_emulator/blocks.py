@@ -32,6 +32,7 @@ import numpy as np
 from hil_emulator.errors import HilConfigError
 from hil_emulator.mcap_io import TICK_NS
 from hil_emulator.protocol import Ports
+from hil_emulator.streams import ChunkedDraws
 
 DT = TICK_NS * 1e-9  # s, one control tick
 TWO_PI = 2.0 * math.pi
@@ -42,9 +43,10 @@ TWO_PI = 2.0 * math.pi
 
 @dataclass
 class EncoderState:
-    """The encoder's noise generator."""
+    """The encoder's noise stream (None without noise): standard normals ``[1, n]`` per tick from the
+    generator seeded with the encoder's ``seed`` (:class:`hil_emulator.streams.ChunkedDraws`)."""
 
-    rng: np.random.Generator
+    noise: ChunkedDraws | None
 
 
 @dataclass
@@ -77,20 +79,28 @@ class Encoder:
         self.reset()
 
     def reset(self) -> dict[str, Any]:
-        self.state = EncoderState(np.random.default_rng(self.seed))
         n = self.resolution.shape[0]
+        noise = None
+        if self.noise_std is not None:
+            noise = ChunkedDraws([np.random.default_rng(self.seed)], n, "normal")
+        self.state = EncoderState(noise)
         return {"counts": np.zeros(n, dtype=np.int64), "y": np.zeros(n)}
 
     def update(self, tick: int, inputs: Ports) -> dict[str, Any]:
         x = inputs["q"] + self.bias
-        if self.noise_std is not None:
-            x = x + self.noise_std * self.state.rng.standard_normal(x.shape)
+        if self.state.noise is not None:
+            x = x + self.noise_std * self.state.noise.next()[0]
         counts = np.rint(x / self.resolution).astype(np.int64)
         return {"counts": counts, "y": self.position(counts)}
 
     def position(self, counts: np.ndarray) -> np.ndarray:
         """Measured position ``y = r c`` ``[n]`` (float64) of integer ``counts``."""
         return counts * self.resolution
+
+
+def jitter_ticks_ns(d: float) -> int:
+    """A sampling-time offset (ns, float) rounded half-to-even and clipped to +-T/2."""
+    return int(np.clip(round(d), -TICK_NS // 2, TICK_NS // 2))
 
 
 def counts_per_rev(n: float) -> float:
@@ -102,9 +112,11 @@ def counts_per_rev(n: float) -> float:
 class SensorLinkState:
     """Samples in flight: a ring of ``delay_ticks + 1`` slots (``stamp_ns [D+1]``, ``counts [D+1, n]``,
     ``y [D+1, n]``, ``valid [D+1]``: False for a dropped sample or a slot not yet written), the
-    number of samples taken so far, and the generator of jitter and drops."""
+    number of samples taken so far, and the streams of jitter (standard normals) and drops (uniforms),
+    both from the generator seeded with the link's ``seed`` (None where the link has neither)."""
 
-    rng: np.random.Generator
+    jitter: ChunkedDraws | None
+    drop: ChunkedDraws | None
     stamp_ns: np.ndarray
     counts: np.ndarray
     y: np.ndarray
@@ -122,7 +134,8 @@ class SensorLink:
     ``delivered`` is False). At tick k the position is sampled at ``t = k T + d_k``,
     ``d_k ~ N(0, jitter_ns²)`` rounded and clipped to ``+-T/2`` (first-order: ``q(t) ~ q_k + qd_k d_k``),
     quantised, stamped ``k T + d_k`` and delivered at tick ``k + delay_ticks``; each sample is lost
-    with probability ``drop_prob``. Draw order per tick: jitter, encoder noise, drop.
+    with probability ``drop_prob``. Jitter and drops come from the link's generator, in chunks
+    (:mod:`hil_emulator.streams`), the encoder noise from the encoder's.
     """
 
     inputs: ClassVar[tuple[str, ...]] = ("q", "qd")
@@ -143,8 +156,10 @@ class SensorLink:
     def reset(self) -> dict[str, Any]:
         self.encoder.reset()
         slots, n = self.delay_ticks + 1, self.encoder.resolution.shape[0]
+        rng = [np.random.default_rng(self.seed)]
         self.state = SensorLinkState(
-            np.random.default_rng(self.seed),
+            ChunkedDraws(rng, 1, "normal") if self.jitter_ns > 0 else None,
+            ChunkedDraws(rng, 1, "uniform") if self.drop_prob > 0 else None,
             np.zeros(slots, dtype=np.int64),
             np.zeros((slots, n), dtype=np.int64),
             np.zeros((slots, n)),
@@ -156,11 +171,11 @@ class SensorLink:
         st = self.state
         q = inputs["q"]
         d = 0
-        if self.jitter_ns > 0:
-            d = int(np.clip(round(st.rng.normal(0.0, self.jitter_ns)), -TICK_NS // 2, TICK_NS // 2))
+        if st.jitter is not None:
+            d = jitter_ticks_ns(self.jitter_ns * float(st.jitter.next()[0, 0]))
             q = q + inputs["qd"] * (d * 1e-9)
         enc = self.encoder.update(tick, {"q": q})
-        dropped = self.drop_prob > 0 and st.rng.random() < self.drop_prob
+        dropped = st.drop is not None and float(st.drop.next()[0, 0]) < self.drop_prob
         slots = self.delay_ticks + 1
         i = st.taken % slots
         st.stamp_ns[i] = tick * TICK_NS + d
@@ -413,7 +428,9 @@ class StickSlipFriction:
 
         ``q, qd, tau``: sequences of n floats. ``plant_dyn`` provides ``forward1(q, qd, tau) -> qdd``
         and ``minv1(q) -> H^-1`` (``[n]``, ``[n][n]``), the plant's dynamics for one state. Scalar
-        Python (n is at most a few joints; numpy per-call overhead would dominate).
+        Python (n is at most a few joints; numpy per-call overhead would dominate), except the
+        Stribeck exponential: numpy's exp (its SIMD exp differs from ``math.exp`` in the last bit, and a
+        fleet evaluates the same law on arrays, :func:`hil_emulator.fleet.friction_step`).
         """
         n = len(qd)
         Fs, Fc, vs, dv = self._fs, self._fc, self._vs, self.dv
@@ -427,7 +444,7 @@ class StickSlipFriction:
                 zone.append(j)
                 qd[j] = 0.0
             elif v != 0.0:
-                mag = Fc[j] + (Fs[j] - Fc[j]) * math.exp(-((v / vs[j]) ** 2))
+                mag = Fc[j] + (Fs[j] - Fc[j]) * float(np.exp(-((v / vs[j]) ** 2)))
                 f[j] = -mag if v > 0.0 else mag
         if not zone:
             return f, qd, []

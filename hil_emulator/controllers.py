@@ -79,6 +79,17 @@ class CosineReference:
             qdd.append(-a * (cos * dphi * dphi + sin * (two_pi * ch)))
         return q, qd, qdd
 
+    def batch(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`at` at ``k`` times ``t [k]`` (s): position, velocity, acceleration ``[k, n]`` (the same
+        operations elementwise; a fleet's episodes)."""
+        two_pi = 2.0 * math.pi
+        t = np.asarray(t, dtype=np.float64)[:, None]
+        c, a, f, ch = (np.asarray(x, dtype=np.float64)[None] for x in zip(*self._joints, strict=True))
+        phi = two_pi * (f * t + 0.5 * ch * t * t)
+        dphi = two_pi * (f + ch * t)
+        cos, sin = np.cos(phi), np.sin(phi)
+        return c + a * cos, -a * sin * dphi, -a * (cos * dphi * dphi + sin * (two_pi * ch))
+
 
 def wam_reference() -> CosineReference:
     """Default WAM reference: a different frequency per joint around the upright pose, limits respected."""

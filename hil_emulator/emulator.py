@@ -101,8 +101,13 @@ def record(
     ensemble: bool = False,
     supervise: float | None = None,
     fallback: str = "hold",
+    nominal: Hardware | None = None,
 ) -> tuple[EpisodeResult, dict]:
     """Closed-loop episode recorded to ``out_path``; returns the result and its one-line summary dict.
+
+    ``nominal``: the hardware the controller is built for (its motor law is the one the controller
+    inverts; default ``hardware``: a fleet's re-run episode has randomised hardware and a controller
+    built for the nominal one).
 
     ``model_spec`` names the controller's model (:func:`hil_emulator.models.load_model`; a
     checkpoint's seed ``seed_index``, or its seeds' ``ensemble``; ``supervise``, ``fallback``: the
@@ -119,12 +124,12 @@ def record(
     """
     hw = hardware or default_hardware(system, seed=seed)
     controller, model_meta = build_controller(
-        system, controller_kind, model_spec, hw, seed_index, ensemble, supervise, fallback
+        system, controller_kind, model_spec, nominal or hw, seed_index, ensemble, supervise, fallback
     )
     lat = latency if latency is not None else LatencyModel(seed=seed + LATENCY_SEED_OFFSET)
     ctl_clock = ControllerClock(clock, lat)
     base = controller.controller if isinstance(controller, UncertaintySupervisor) else controller
-    q0 = _start(system, base, hw)
+    q0 = _start(system, base, nominal or hw)
     meta = {
         "run": {
             "system": system.name,

@@ -416,21 +416,8 @@ class EpisodeResult:
         return self.ticks * DT
 
     def swing_up(self) -> dict:
-        """Swing-up success: upright (|q_p - pi| < 0.2 rad) for the final >= 1 s of the episode."""
-        err = np.abs(np.array([wrap(a - math.pi) for a in self.q[:, 1]]))
-        up = err < UPRIGHT_TOL
-        if up.all():
-            first = 0
-        elif up[-1]:
-            first = int(np.flatnonzero(~up)[-1]) + 1
-        else:
-            first = None
-        ok = first is not None and (len(up) - first) * DT >= UPRIGHT_HOLD_S and self.stop_reason is None
-        return {
-            "swing_up": bool(ok),
-            "time_to_upright_s": None if first is None else round(first * DT, 3),
-            "final_angle_error_rad": float(err[-1]),
-        }
+        """Swing-up success (:func:`swing_up_of` of the pendulum's trace)."""
+        return swing_up_of(self.q[:, 1], self.stop_reason is not None)
 
     def tracking(self, reference, skip_s: float = 1.0) -> dict:
         """RMS and max position error (rad) against ``reference(t)`` after ``skip_s`` (at most half
@@ -461,6 +448,25 @@ class EpisodeResult:
             "wall_s": round(self.wall_s, 3),
             "real_time_factor": round(self.duration_s / self.wall_s, 2) if self.wall_s > 0 else None,
         }
+
+
+def swing_up_of(q_pendulum: np.ndarray, stopped: bool) -> dict:
+    """Swing-up success of a pendulum trace ``[K+1]`` (rad): upright (|q_p - pi| < UPRIGHT_TOL) for the
+    final >= UPRIGHT_HOLD_S of the episode and no stop; the time it got there and the final error."""
+    err = np.abs(np.array([wrap(a - math.pi) for a in q_pendulum.tolist()]))
+    up = err < UPRIGHT_TOL
+    if up.all():
+        first = 0
+    elif up[-1]:
+        first = int(np.flatnonzero(~up)[-1]) + 1
+    else:
+        first = None
+    ok = first is not None and (len(up) - first) * DT >= UPRIGHT_HOLD_S and not stopped
+    return {
+        "swing_up": bool(ok),
+        "time_to_upright_s": None if first is None else round(first * DT, 3),
+        "final_angle_error_rad": float(err[-1]),
+    }
 
 
 def initial_state(system_name: str, n: int) -> tuple[np.ndarray, np.ndarray]:

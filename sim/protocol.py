@@ -72,12 +72,24 @@ def terms_at(
 def batched_terms_at(
     model: DynamicsModel, q: list[float], qd: list[float], qd_energy: list[float]
 ) -> tuple[list[list[float]], list[float], float, float]:
-    """:func:`terms_at` by the batched protocol: one ``inverse`` at the n + 1 accelerations
-    0, e_1 .. e_n (A's columns are the differences) and one ``energy``."""
-    n = len(q)
-    acc = np.vstack([np.zeros(n), np.eye(n)])
-    rows = model.inverse(np.repeat([q], n + 1, 0), np.repeat([qd], n + 1, 0), acc).tolist()
-    b = rows[0]
-    a = [[rows[1 + j][i] - b[i] for j in range(n)] for i in range(n)]
-    t, v = model.energy(np.array([q]), np.array([qd_energy]))
-    return a, b, float(t[0]), float(v[0])
+    """:func:`terms_at` by the batched protocol (:func:`batched_terms` at one state)."""
+    a, b, t, v = batched_terms(model, np.array([q]), np.array([qd]), np.array([qd_energy]))
+    return a[0].tolist(), b[0].tolist(), float(t[0]), float(v[0])
+
+
+def batched_terms(
+    model: DynamicsModel, q: np.ndarray, qd: np.ndarray, qd_energy: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """``(A [B, n, n], b [B, n], T [B], V [B])`` of :func:`terms_at` at B states ``[B, n]`` by the
+    batched protocol: one ``inverse`` at the (n + 1) B states with accelerations 0, e_1 .. e_n (A's
+    columns are the differences to b) and one ``energy`` at ``(q, qd_energy)``. One implementation
+    for one state and for a fleet's states, so both give the same numbers."""
+    q, qd = np.asarray(q, dtype=np.float64), np.asarray(qd, dtype=np.float64)
+    k, n = q.shape
+    acc = np.vstack([np.zeros(n), np.eye(n)])  # [n + 1, n]
+    rows = model.inverse(np.repeat(q, n + 1, 0), np.repeat(qd, n + 1, 0), np.tile(acc, (k, 1)))
+    rows = np.asarray(rows, dtype=np.float64).reshape(k, n + 1, n)
+    b = rows[:, 0]
+    a = (rows[:, 1:] - b[:, None, :]).swapaxes(1, 2)  # a[:, i, j] = rows[:, 1 + j, i] - b[:, i]
+    t, v = model.energy(q, np.asarray(qd_energy, dtype=np.float64))
+    return a, b, np.asarray(t, dtype=np.float64), np.asarray(v, dtype=np.float64)

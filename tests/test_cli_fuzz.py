@@ -82,6 +82,18 @@ def _limit(name: str) -> float:
 TRAIN = ["train", "--model", "ffnn", "--data", "{tiny}", "--out", "{run}"]
 RECORD = ["hil", "record", "--system", "furuta", "--controller", "zero", "--duration", "0.1"]
 REPLAY = ["hil", "replay", "--controller", "zero"]
+FLEET = [
+    "hil",
+    "fleet",
+    "--system",
+    "furuta",
+    "--controller",
+    "zero",
+    "--episodes",
+    "2",
+    "--duration",
+    "0.01",
+]
 
 # sub-command -> (valid argv template, {option: spec}); "{...}" are filled in per case (see _fill)
 COMMANDS: dict[str, tuple[list[str], dict[str, object]]] = {
@@ -157,6 +169,19 @@ COMMANDS: dict[str, tuple[list[str], dict[str, object]]] = {
             "--fallback": "name",
         },
     ),
+    "hil-fleet": (
+        [*FLEET, "--out", "{run}"],
+        {
+            "--episodes": Int(1, _limit("episodes")),
+            "--duration": Float(0.002, _limit("duration")),
+            "--seed": Int(0, MAX_SEED),
+            "--seed-index": Int(0),
+            "--reruns": Int(0),
+            "--controller": "name",
+            "--model": "name",
+            "--system": "name",
+        },
+    ),
     "hil-salvage": (["hil", "salvage", "--in", "{rec}", "--out", "{out_mcap}"], {}),
     "hil-dataset": (
         ["hil", "dataset", "--in", "{rec}", "--out", "{out_npz}"],
@@ -175,7 +200,7 @@ COMMANDS: dict[str, tuple[list[str], dict[str, object]]] = {
 # where a command's output goes: bad --out values for a file (suffix) or a run folder
 FILE_OUT = {"data-generate": ".npz", "rollout": ".npz", "hil-dataset": ".npz", "evaluate": ".json",
             "hil-record": ".mcap", "hil-replay": ".mcap", "hil-salvage": ".mcap"}  # fmt: skip
-RUN_OUT = ("train", "sweep", "energy-control", "inverse-dynamics-control")
+RUN_OUT = ("train", "sweep", "energy-control", "inverse-dynamics-control", "hil-fleet")
 
 
 def _option_cases():
@@ -224,6 +249,9 @@ INPUT_CASES = [
     ([*REPLAY, "--in", "{missing}.mcap", "--out", "{out_mcap}"], "cannot read"),
     ([*REPLAY, "--in", "{garbage}.npz", "--out", "{out_mcap}"], "not an MCAP"),
     (["hil", "salvage", "--in", "{missing}.mcap", "--out", "{out_mcap}"], "cannot read"),
+    ([*FLEET, "--randomize", "{missing}.toml", "--out", "{run}"], "not found"),
+    ([*FLEET, "--faults", "{bad_toml}", "--out", "{run}"], "fault file"),
+    ([*FLEET, "--system", "wam4", "--controller", "energy", "--out", "{run}"], "furuta and cartpole"),
     (["hil", "dataset", "--in", "{missing}.mcap", "--out", "{out_npz}"], "cannot read"),
     (["sweep", "{missing}.toml", "--out", "{run}"], "not found"),
     # commands whose range checks are not in this module's care: parse-level errors only

@@ -1,0 +1,232 @@
+"""Fleet mode: E episodes stepped together equal E single-episode runs bit for bit (float64 rigid-body
+plant, closed-form / rigid-body controller models), a campaign is reproducible from its seed, faults
+act where and when declared, and bad campaign files are named errors."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from hil_emulator.campaign import (
+    Campaign,
+    Distribution,
+    FaultSpec,
+    episode,
+    episode_hardware,
+    load_campaign,
+    schedule,
+    wilson,
+)
+from hil_emulator.errors import HilConfigError
+from hil_emulator.faults import Fault, FaultSchedule
+from hil_emulator.fleet import FleetHardware, run_fleet
+from hil_emulator.fleet_controllers import fleet_controller
+from hil_emulator.hardware import default_hardware, make_controller
+from hil_emulator.loop import initial_state, run_episode
+from hil_emulator.streams import ChunkedDraws
+from sim import load_system
+
+SHORT_S = 0.6  # s per equivalence episode (300 ticks: the start in stiction, the first swings)
+WILSON_TOL = 5e-4  # the published 3-decimal Wilson bounds
+
+RANDOM = {
+    "mass": Distribution("uniform", (0.9, 1.1)),
+    "length": Distribution("uniform", (0.9, 1.1)),
+    "friction": Distribution("uniform", (0.7, 1.3)),
+    "sensor_delay": Distribution("integers", (0, 2)),
+    "drop_prob": Distribution("fixed", (0.05,)),
+    "jitter_ns": Distribution("fixed", (20_000.0,)),
+    "motor_resistance": Distribution("uniform", (0.9, 1.1)),
+}
+
+
+def _campaign(seed: int = 3, faults=()) -> Campaign:
+    return Campaign(seed=seed, randomize=RANDOM, hardware={"noise": True}, faults=tuple(faults))
+
+
+def _fleet(system_name: str, kind: str, campaign: Campaign, episodes: int, duration: float):
+    system = load_system(system_name)
+    eps = [episode(campaign, e) for e in range(episodes)]
+    built = [episode_hardware(system, campaign, ep) for ep in eps]
+    nominal = default_hardware(system, seed=0, **campaign.hardware)
+    model = system.analytic() if system.analytic() is not None else None
+    if model is None:
+        from sim.rigid_body import rigid_body_model
+
+        model = rigid_body_model(system)
+    ctl = make_controller(kind, model, nominal, system.name)
+    fhw = FleetHardware.stack([b[0] for b in built], [b[1] for b in built])
+    q0 = ctl.reference(0.0)[0] if kind == "id" else initial_state(system.name, system.n_dof)[0]
+    sched = schedule(campaign, eps, system.n_dof, len(fhw.joints))
+    result = run_fleet(system.name, fhw, fleet_controller(ctl, episodes), duration, q0, faults=sched)
+    return system, ctl, built, q0, result
+
+
+@pytest.mark.parametrize("system_name", ["furuta", "cartpole"])
+def test_fleet_episode_equals_single_episode_energy(system_name):
+    system, ctl, built, q0, result = _fleet(system_name, "energy", _campaign(), 3, SHORT_S)
+    for e, (hw, plant) in enumerate(built):
+        single = run_episode(system, ctl, hw, SHORT_S, plant_model=plant, q0=q0)
+        q, qd, u = result.trace(e)
+        assert single.stop_reason == result.stop_reason[e]
+        np.testing.assert_array_equal(single.q, q)
+        np.testing.assert_array_equal(single.qd, qd)
+        np.testing.assert_array_equal(single.u, u)
+        assert single.controller_calls == result.controller_calls[e]
+
+
+def test_fleet_episode_equals_single_episode_wam_tracking():
+    system, ctl, built, q0, result = _fleet("wam4", "id", _campaign(), 2, 0.3)
+    for e, (hw, plant) in enumerate(built):
+        single = run_episode(system, ctl, hw, 0.3, plant_model=plant, q0=q0)
+        np.testing.assert_array_equal(single.q, result.trace(e)[0])
+
+
+def test_fleet_episodes_differ_and_rerun_from_seed():
+    _, _, _, _, a = _fleet("furuta", "energy", _campaign(seed=5), 3, 0.3)
+    _, _, _, _, b = _fleet("furuta", "energy", _campaign(seed=5), 3, 0.3)
+    _, _, _, _, c = _fleet("furuta", "energy", _campaign(seed=6), 3, 0.3)
+    np.testing.assert_array_equal(a.q, b.q)
+    assert not np.array_equal(a.q[-1, 0], a.q[-1, 1])  # episodes draw their own hardware
+    assert not np.array_equal(a.q, c.q)
+
+
+def test_campaign_episode_is_its_own_draw():
+    camp = _campaign(seed=9)
+    assert episode(camp, 7) == episode(camp, 7)
+    assert episode(camp, 7).params != episode(camp, 8).params
+
+
+def test_chunked_draws_are_the_per_tick_stream():
+    rng_a, rng_b = np.random.default_rng(4), np.random.default_rng(4)
+    d = ChunkedDraws([rng_a], 3, "normal", chunk=7)
+    rows = np.array([d.next()[0].copy() for _ in range(20)])
+    np.testing.assert_array_equal(rows, np.array([rng_b.standard_normal(3) for _ in range(20)]))
+
+
+def test_wilson_interval_published_values():
+    lo, hi = wilson(8, 10)  # Wilson (1927) score interval, 95 %: 0.490 - 0.943
+    assert abs(lo - 0.490) < WILSON_TOL and abs(hi - 0.943) < WILSON_TOL
+    assert wilson(0, 20)[0] == 0.0 and wilson(20, 20)[1] == 1.0
+    assert all(math.isnan(x) for x in wilson(0, 0))
+
+
+def _schedule(fault: Fault, e: int = 2) -> FaultSchedule:
+    return FaultSchedule(e, [fault], [np.array([True, False])], [np.full(e, fault.start_s)], [0, 1], 2, 1)
+
+
+def test_stuck_sensor_holds_its_value_in_the_window_only():
+    s = _schedule(Fault("sensor", "stuck", start_s=0.01, duration_s=0.01, joint=1))  # ticks 5..9
+    ys = []
+    for k in range(14):
+        y = np.full((2, 2), float(k))
+        _, y = s.sensor(k, np.ones(2, dtype=bool), y, y)
+        ys.append(y)
+    ys = np.array(ys)
+    np.testing.assert_array_equal(ys[5:10, 0, 1], 5.0)  # frozen at the value at the fault's start
+    np.testing.assert_array_equal(ys[:, 0, 0], np.arange(14))  # the other joint untouched
+    np.testing.assert_array_equal(ys[10:, 0, 1], np.arange(10, 14))  # released
+    np.testing.assert_array_equal(ys[:, 1, 1], np.arange(14))  # the episode without the fault
+
+
+@pytest.mark.parametrize(
+    ("kind", "expect"),
+    [
+        ("off", [0] * 10),
+        ("intermittent", [0, 0, 1, 1] * 2 + [0, 0]),
+        ("slow", [1, 0, 0, 1, 0, 0, 1, 0, 0, 1]),
+    ],
+)
+def test_sensor_sample_faults_drop_the_declared_ticks(kind, expect):
+    s = _schedule(
+        Fault("sensor", kind, start_s=0.0, duration_s=0.02, period_ticks=2 if kind != "slow" else 3)
+    )
+    got = [int(s.sensor(k, np.ones(2, dtype=bool), np.zeros((2, 2)), None)[0][0]) for k in range(10)]
+    assert got == expect
+
+
+def test_overrun_holds_the_command_and_is_counted():
+    camp = _campaign(faults=[FaultSpec(Fault("controller", "overrun", start_s=0.1, duration_s=0.05))])
+    _, _, _, _, res = _fleet("furuta", "energy", camp, 2, 0.3)
+    calls_in_window = 25  # 0.05 s of ticks; the drops (5 %) and the delays take a few away
+    assert all(0 < o <= calls_in_window for o in res.overruns)
+
+
+def test_actuator_off_applies_zero_command():
+    camp = _campaign(faults=[FaultSpec(Fault("actuator", "off", start_s=0.1, duration_s=0.1))])
+    _, _, _, _, res = _fleet("furuta", "energy", camp, 2, 0.3)
+    np.testing.assert_array_equal(res.u[50:100], 0.0)
+    assert np.abs(res.u[100:]).max() > 0
+
+
+@pytest.mark.parametrize(
+    ("text", "needle"),
+    [
+        ("[randomize.mas]\ndist = 'uniform'\nlow = 1\nhigh = 2\n", "unknown parameter"),
+        ("[randomize.mass]\ndist = 'beta'\n", "unknown distribution"),
+        ("[randomize.mass]\ndist = 'uniform'\nlow = 2\n", "takes low, high"),
+        ("[randomize.mass]\ndist = 'uniform'\nlow = 2\nhigh = 1\n", "high < low"),
+        ("[hardware]\nnoize = true\n", "unknown option"),
+        ("seed = [1\n", "not valid TOML"),
+    ],
+)
+def test_bad_randomisation_file_is_a_named_error(tmp_path: Path, text, needle):
+    f = tmp_path / "r.toml"
+    f.write_text(text)
+    with pytest.raises(HilConfigError, match=needle):
+        load_campaign(f)
+
+
+@pytest.mark.parametrize(
+    ("text", "needle"),
+    [
+        ("[[fault]]\ntarget = 'sensor'\nkind = 'melted'\nstart_s = 1\nduration_s = 1\n", "not 'melted'"),
+        ("[[fault]]\ntarget = 'gps'\nkind = 'off'\nstart_s = 1\nduration_s = 1\n", "fault target"),
+        ("[[fault]]\ntarget = 'sensor'\nkind = 'off'\nstart_s = 1\nduration_s = 0\n", "duration_s > 0"),
+        (
+            "[[fault]]\ntarget = 'sensor'\nkind = 'off'\nstart_s = 1\nduration_s = 1\ncolour = 2\n",
+            "unknown field",
+        ),
+    ],
+)
+def test_bad_fault_file_is_a_named_error(tmp_path: Path, text, needle):
+    f = tmp_path / "f.toml"
+    f.write_text(text)
+    with pytest.raises(HilConfigError, match=needle):
+        load_campaign(None, f)
+
+
+def test_fleet_cli_writes_outputs_and_rerun_mcaps_match(tmp_path: Path, capsys):
+    from experiments.cli import main
+
+    rand = tmp_path / "r.toml"
+    rand.write_text(
+        "seed = 2\n[hardware]\nnoise = true\n[randomize.mass]\ndist = 'uniform'\nlow = 0.8\nhigh = 1.2\n"
+    )
+    out = tmp_path / "fleet"
+    args = [
+        "hil",
+        "fleet",
+        "--system",
+        "furuta",
+        "--controller",
+        "energy",
+        "--episodes",
+        "4",
+        "--duration",
+        "0.5",
+    ]
+    code = main([*args, "--randomize", str(rand), "--reruns", "1", "--no-progress", "--out", str(out)])
+    assert code in (0, None)
+    line = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert line["episodes"] == 4
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["success"]["episodes"] == 4 and "mass" in summary["cells"]
+    assert (out / "episodes.csv").read_text().count("\n") == 5
+    assert (out / "report.md").exists()
+    assert summary["reruns"] and all(r["max_abs_q_diff"] == 0.0 for r in summary["reruns"])
+    assert all(Path(r["mcap"]).exists() for r in summary["reruns"])
