@@ -3,6 +3,7 @@
     delan hil record --system furuta --controller energy --model analytic --duration 10 --out F.mcap
     delan hil record --system furuta --controller energy --model runs/x/model.ckpt --out G.mcap
     delan hil replay --in F.mcap --controller energy --model analytic --out G.mcap
+    delan hil replay --in DIR --controller energy --model runs/x/model.ckpt   # every recording under DIR
     delan hil salvage --in BROKEN.mcap --out OK.mcap
     delan hil dataset --in F.mcap --out F.npz
     delan hil fleet --system furuta --controller energy --episodes 1024 --randomize R.toml --out DIR
@@ -184,6 +185,8 @@ def _replay(args) -> int:
     C.check_int("--seed-index", args.seed_index, minimum=0)
     C.check_float("--supervise", args.supervise, above=0.0)
     max_fraction = _miss_fraction(args, None)
+    if Path(args.input).is_dir():
+        return _replay_corpus(args)
     if args.out is not None:
         _check_mcap_out(args)
     name = args.system
@@ -217,6 +220,7 @@ def _fleet(args) -> int:
     C.check_seed("--seed", args.seed)
     C.check_int("--seed-index", args.seed_index, minimum=0)
     C.check_int("--reruns", args.reruns, minimum=0)
+    C.check_int("--workers", args.workers, minimum=1, maximum=256)
     C.check_output_dir("--out", args.out)
     summary = run_campaign(
         args.system,
@@ -231,6 +235,8 @@ def _fleet(args) -> int:
         seed_index=args.seed_index,
         reruns=args.reruns,
         progress=not args.no_progress,
+        workers=args.workers,
+        plant=args.plant,
     )
     rate = summary["success"]
     _print(
@@ -247,6 +253,54 @@ def _fleet(args) -> int:
         }
     )
     return 0
+
+
+def _replay_corpus(args) -> int:
+    """``--in DIR``: every recording under DIR against the controller; one line per file, then the
+    summary (exit 1 with ``--require-identical`` unless every file replays bit for bit)."""
+    from experiments import cli_checks as C
+    from hil_emulator.emulator import build_controller, default_hardware, replay_corpus
+    from sim import load_system
+
+    if args.out is not None:
+        C.check_output_file("--out", args.out, suffix=".json")
+    controllers: dict = {}
+
+    def controller_for(name: str):
+        if name not in controllers:
+            system = load_system(args.system or name)
+            controllers[name], _ = build_controller(
+                system,
+                args.controller,
+                args.model,
+                default_hardware(system),
+                args.seed_index,
+                args.ensemble,
+                args.supervise,
+                args.fallback,
+            )
+        return controllers[name]
+
+    rows = replay_corpus(args.input, controller_for, any_schema=args.any_schema, clock=args.clock)
+    for r in rows:
+        _print({k: r.get(k) for k in ("file", "system", "identical", "max_abs_diff", "rms_diff", "error")})
+    failed = [r["file"] for r in rows if "error" in r]
+    differ = [r["file"] for r in rows if "error" not in r and not r["identical"]]
+    finite = [r["max_abs_diff"] for r in rows if "error" not in r and math.isfinite(r["max_abs_diff"])]
+    summary = {
+        "files": len(rows),
+        "identical": len(rows) - len(failed) - len(differ),
+        "different": len(differ),
+        "errors": len(failed),
+        "worst_max_abs_diff": max(finite, default=0.0),
+        "out": args.out,
+    }
+    if args.out is not None:
+        Path(args.out).write_text(
+            json.dumps({"summary": summary, "files": rows}, indent=2, default=_json_default)
+        )
+    _print(summary)
+    return 1 if (args.require_identical and (failed or differ)) else 0
 
 
 def _salvage(args) -> int:
@@ -373,7 +427,9 @@ def register(subparsers) -> None:
     r.set_defaults(func=_record)
 
     p2 = sub.add_parser("replay", help="feed a recording's /sensors to a controller and compare commands")
-    p2.add_argument("--in", dest="input", required=True, help="recorded .mcap")
+    p2.add_argument(
+        "--in", dest="input", required=True, help="recorded .mcap, or a folder: every .mcap under it"
+    )
     p2.add_argument("--controller", required=True, choices=_CONTROLLERS)
     p2.add_argument("--model", default="analytic", help=f"the controller's model: {_MODEL_HELP}")
     seed_index(p2)
@@ -385,7 +441,11 @@ def register(subparsers) -> None:
         help="the controller's clock (default: the recording's, virtual for a recording that names none)",
     )
     p2.add_argument("--system", default=None, help="default: the system named in the recording")
-    p2.add_argument("--out", default=None, help="write /sensors, /command, /controller/timing here")
+    p2.add_argument(
+        "--out",
+        default=None,
+        help="write /sensors, /command, /controller/timing here (a folder --in: the per-file report .json)",
+    )
     p2.add_argument(
         "--require-identical", action="store_true", help="exit 1 unless commands match bit for bit"
     )
@@ -415,6 +475,18 @@ def register(subparsers) -> None:
     )
     f.add_argument(
         "--out", required=True, help="output folder (episodes.csv, summary.json, report.md, mcap/)"
+    )
+    f.add_argument(
+        "--workers",
+        type=int,
+        default=2,
+        help="processes the episodes are split over (the numbers do not change)",
+    )
+    f.add_argument(
+        "--plant",
+        choices=("rigid", "newton"),
+        default="rigid",
+        help="the episodes' plant: the float64 rigid-body kernels (default) or Newton's replicated worlds",
     )
     f.add_argument("--no-progress", action="store_true", help="no progress bar")
     f.add_argument("--force", action="store_true", help="allow runs beyond the usual size limits")

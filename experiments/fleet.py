@@ -28,7 +28,7 @@ from hil_emulator.blocks import DT
 from hil_emulator.campaign import Campaign, episode, episode_hardware, load_campaign, schedule, wilson
 from hil_emulator.emulator import _start, build_controller, record
 from hil_emulator.errors import HilConfigError
-from hil_emulator.fleet import FleetHardware, run_fleet, swing_up_metrics
+from hil_emulator.fleet import FleetHardware, FleetResult, run_fleet, swing_up_metrics
 from hil_emulator.fleet_controllers import fleet_controller
 from hil_emulator.hardware import default_hardware
 from hil_emulator.loop import initial_state
@@ -37,6 +37,7 @@ from sim import load_system
 MAX_RERUNS = 20  # failed episodes re-run alone and recorded (at most)
 SUCCESS_RERUNS = 2  # successful ones
 WORST_TRACES = 4  # episodes drawn in the traces figure
+SEQUENTIAL_SAMPLE = 3  # episodes timed alone (single-episode emulator, no recording) for the comparison
 QUARTILES = 4
 
 
@@ -114,8 +115,13 @@ def run_campaign(
     seed_index: int | None = None,
     reruns: int = MAX_RERUNS,
     progress: bool = True,
+    workers: int = 2,
+    plant: str = "rigid",
 ) -> dict:
-    """Run the campaign (module docstring) and return its summary."""
+    """Run the campaign (module docstring) and return its summary. ``workers``: processes the
+    episodes are split over (contiguous parts, this process runs the first with the progress bar;
+    episodes are independent, so the split changes no number); ``plant``: "rigid" (the float64 tree
+    kernels, batched) or "newton" (:mod:`hil_emulator.fleet_newton`)."""
     from tqdm import tqdm
 
     system = load_system(system_name)
@@ -128,35 +134,42 @@ def run_campaign(
     t0 = time.perf_counter()
     eps = [episode(campaign, e) for e in range(episodes)]
     built = [episode_hardware(system, campaign, ep) for ep in eps]
-    hws, plants = [b[0] for b in built], [b[1] for b in built]
     out_dir = Path(out_dir)  # created once everything is checked
     out_dir.mkdir(parents=True, exist_ok=True)
-    fhw = FleetHardware.stack(hws, plants)
-    q0 = _start(system, ctl, nominal)
-    if q0 is None:
-        q0 = initial_state(system.name, system.n_dof)[0]
-    sched = schedule(campaign, eps, system.n_dof, len(fhw.joints))
     ticks = int(round(duration_s / DT))
+    parts = np.array_split(np.arange(episodes), max(1, min(workers, episodes)))
     bar = tqdm(total=ticks, unit="tick", disable=not progress, desc=f"{episodes} episodes")
     last = [0]
 
     def tick(k: int) -> None:
         bar.update(k - last[0])
         last[0] = k
-        bar.set_postfix(
-            episodes_per_s=f"{episodes * k * DT / max(time.perf_counter() - t0, 1e-9) / duration_s:.1f}"
-        )
+        rate = episodes * k * DT / max(time.perf_counter() - t0, 1e-9) / duration_s
+        bar.set_postfix(episodes_per_s=f"{rate:.1f}")
 
-    result = run_fleet(
-        system.name, fhw, fleet_controller(ctl, episodes), duration_s, q0, faults=sched, progress=tick
-    )
+    job = (system_name, campaign, controller_kind, model_spec, seed_index, duration_s, plant)
+    with _pool(len(parts) - 1) as pool:
+        futs = [pool.submit(_part, *job, [int(i) for i in idx]) for idx in parts[1:]]
+        mine = [int(i) for i in parts[0]]
+        first = _run_part(
+            system,
+            ctl,
+            nominal,
+            campaign,
+            [eps[i] for i in mine],
+            duration_s,
+            plant,
+            tick,
+            [built[i] for i in mine],
+        )
+        result = FleetResult.concat([first, *(f.result() for f in futs)])
     bar.close()
     fleet_wall = time.perf_counter() - t0
     if controller_kind == "energy":
         metrics = swing_up_metrics(result)
         for m in metrics:
             m["success"] = m.pop("swing_up")
-        energy_err = _energy_error(system, plants, result)
+        energy_err = _energy_error(system, [b[1] for b in built], result)
     else:
         ref = getattr(ctl, "reference", None)
         metrics = [
@@ -164,7 +177,7 @@ def run_campaign(
             for e in range(episodes)
         ]
         energy_err = np.full(episodes, math.nan)
-    labels = sched.labels()
+    labels = [fs.fault.label for fs in campaign.faults]
     rows = _rows(campaign, eps, result, metrics, energy_err, labels)
     ok = np.array([r["success"] for r in rows])
     reran = _rerun(
@@ -181,12 +194,14 @@ def run_campaign(
         reruns,
         out_dir,
     )
+    sequential = _sequential_s(system, ctl, built[:SEQUENTIAL_SAMPLE], nominal, duration_s) * episodes
     summary = {
         "system": system.name,
         "controller": controller_kind,
         **model_meta,
         "episodes": episodes,
         "duration_s": duration_s,
+        "plant": plant,
         "seed": campaign.seed,
         "randomized": sorted(campaign.randomize),
         "faults": labels,
@@ -195,6 +210,8 @@ def run_campaign(
         "fleet_wall_s": round(fleet_wall, 2),
         "episodes_per_s": round(episodes / fleet_wall, 2),
         "real_time_factor": round(episodes * duration_s / fleet_wall, 1),
+        "sequential_estimate_s": round(sequential, 1),
+        "speedup_vs_sequential": round(sequential / fleet_wall, 2),
         "reruns": reran,
     }
     _write(out_dir, rows, summary)
@@ -202,6 +219,62 @@ def run_campaign(
 
     write_report(out_dir, summary, rows, result, eps, WORST_TRACES)
     return summary
+
+
+def _run_part(
+    system, ctl, nominal, campaign: Campaign, eps, duration_s: float, plant: str, progress=None, built=None
+) -> FleetResult:
+    """One fleet of the episodes ``eps`` (the campaign's draws; ``built``: their hardware and plants
+    if made already) under the controller ``ctl``."""
+    built = built or [episode_hardware(system, campaign, ep) for ep in eps]
+    fhw = FleetHardware.stack([b[0] for b in built], [b[1] for b in built])
+    q0 = _start(system, ctl, nominal)
+    if q0 is None:
+        q0 = initial_state(system.name, system.n_dof)[0]
+    sched = schedule(campaign, eps, system.n_dof, len(fhw.joints))
+    fleet = fleet_controller(ctl, len(eps))
+    worlds = None
+    if plant == "newton":
+        from hil_emulator.fleet_newton import NewtonFleetPlant
+
+        worlds = NewtonFleetPlant(fhw, system, q0, np.zeros(system.n_dof))
+    return run_fleet(system.name, fhw, fleet, duration_s, q0, faults=sched, progress=progress, plant=worlds)
+
+
+def _part(system_name, campaign, kind, model_spec, seed_index, duration_s, plant, indices) -> FleetResult:
+    """A worker process's part of the campaign: episodes ``indices``."""
+    from experiments.cli import configure_process
+
+    configure_process()
+    system = load_system(system_name)
+    nominal = default_hardware(system, seed=0, **campaign.hardware)
+    ctl, _ = build_controller(system, kind, model_spec, nominal, seed_index)
+    eps = [episode(campaign, e) for e in indices]
+    return _run_part(system, ctl, nominal, campaign, eps, duration_s, plant)
+
+
+def _sequential_s(system, ctl, built, nominal, duration_s: float) -> float:
+    """Mean wall time (s) of one episode run alone by the single-episode emulator (no recording)."""
+    from hil_emulator.loop import run_episode
+
+    q0 = _start(system, ctl, nominal)
+    walls = []
+    for hw, plant in built:
+        t = time.perf_counter()
+        run_episode(system, ctl, hw, duration_s, plant_model=plant, q0=q0)
+        walls.append(time.perf_counter() - t)
+    return float(np.mean(walls))
+
+
+def _pool(workers: int):
+    """A spawn-context process pool of ``workers`` (a no-op context for none)."""
+    import contextlib
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    if workers <= 0:
+        return contextlib.nullcontext(None)
+    return ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"))
 
 
 def _rerun(

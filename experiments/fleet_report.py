@@ -86,7 +86,9 @@ def write_report(out: Path, summary: dict, rows: list[dict], result, eps, worst:
         f"# Fleet campaign: {s['system']}, {s['controller']} controller, model {s.get('model', '?')}",
         "",
         f"{s['episodes']} episodes of {s['duration_s']} s, campaign seed {s['seed']}; fleet wall "
-        f"{s['fleet_wall_s']} s ({s['episodes_per_s']} episodes/s, {s['real_time_factor']}x real time).",
+        f"{s['fleet_wall_s']} s ({s['episodes_per_s']} episodes/s, {s['real_time_factor']}x real time); "
+        f"the same episodes one by one in the single-episode emulator: ~{s['sequential_estimate_s']} s "
+        f"(timed on a sample), {s['speedup_vs_sequential']}x the fleet's wall time.",
         "",
         f"**Success: {_pct(s['success'])}** (rate, Wilson 95 % interval, successes/episodes)",
         "",

@@ -19,9 +19,10 @@ Randomisation file (every table optional)::
 Parameters (:data:`PARAMETERS`; scales are factors on the nominal value): ``mass`` (every link's mass,
 first moment and inertia: a denser link), ``length`` (every link's COM distance, and its inertia about
 the COM by the square: a stretched link; the joint offsets of the tree stay nominal), ``inertia`` (the
-inertia about the COM), ``damping`` (viscous), ``friction`` (stiction and Coulomb levels),
-``motor_resistance`` (the motor's R_m: gain and back-EMF), and absolute values ``noise_std`` (encoder
-noise, rad or m), ``sensor_delay`` (ticks, integer), ``drop_prob``, ``jitter_ns``.
+inertia about the COM), ``payload`` (the distal link's mass, first moment and inertia: a payload
+rigidly attached to the end link, as a mass factor), ``damping`` (viscous), ``friction`` (stiction
+and Coulomb levels), ``motor_resistance`` (the motor's R_m: gain and back-EMF), and absolute values
+``noise_std`` (encoder noise, rad or m), ``sensor_delay`` (ticks, integer), ``drop_prob``, ``jitter_ns``.
 
 Fault file: ``[[fault]]`` tables with the fields of :class:`hil_emulator.faults.Fault` plus
 ``probability`` (the fraction of episodes that get it, default 1) and ``start_s`` either a number or
@@ -46,7 +47,7 @@ from hil_emulator.hardware import Hardware, default_hardware
 from sim.kinematic_tree import body_params, split_body_params
 from sim.rigid_body import RigidBodyModel, rigid_body_model
 
-SCALES = ("mass", "length", "inertia", "damping", "friction", "motor_resistance")
+SCALES = ("mass", "length", "inertia", "payload", "damping", "friction", "motor_resistance")
 ABSOLUTE = ("noise_std", "sensor_delay", "drop_prob", "jitter_ns")
 PARAMETERS = SCALES + ABSOLUTE
 DISTRIBUTIONS = {
@@ -247,6 +248,7 @@ def _scaled_theta(plant: RigidBodyModel, p: dict[str, float]) -> np.ndarray:
             continue
         m, c, i_c = split_body_params(rows[b])
         rows[b] = body_params(m * s_m, c * s_l, i_c * (s_m * s_l * s_l * s_i))
+    rows[tree.body[-1]] *= p.get("payload", 1.0)  # the child of the last joint in processing order: a leaf
     damping *= p.get("damping", 1.0)
     return theta
 

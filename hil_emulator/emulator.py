@@ -18,13 +18,14 @@ import contextlib
 import json
 import math
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, ClassVar
 
 import numpy as np
 
 from hil_emulator.clock import ControllerClock, LatencyModel, latency_us
 from hil_emulator.controllers import InverseDynamicsController
-from hil_emulator.errors import HilConfigError, McapSchemaError
+from hil_emulator.errors import HilConfigError, McapReadError, McapSchemaError
 from hil_emulator.hardware import (  # noqa: F401 - re-exported: the emulator's front door
     CONTROLLERS,
     QUANSER,
@@ -254,6 +255,7 @@ class ReplayResult:
     stamp_jitter_ns: float
     controller_calls: int = 0
     clock: str = "virtual"
+    rms_diff: float = 0.0  # over every compared command entry (0 where bit-exact)
 
     @property
     def identical(self) -> bool:
@@ -266,6 +268,7 @@ class ReplayResult:
             "bit_exact": self.n_bit_exact,
             "identical": self.identical,
             "max_abs_diff": self.max_abs_diff,
+            "rms_diff": self.rms_diff,
             "missing_in_recording": self.missing_in_recording,
             "clock": self.clock,
             "controller_calls": self.controller_calls,
@@ -326,8 +329,8 @@ def replay(
     )
     recorded = {m.log_time: m.payload["u"] for m in log.topic("/command")}
     writer = McapLogWriter(out_path, metadata=log.metadata) if out_path is not None else None
-    n_cmp = n_exact = missing = 0
-    max_diff = 0.0
+    n_cmp = n_exact = missing = n_entries = 0
+    max_diff = sq_sum = 0.0
     with writer if writer is not None else contextlib.nullcontext():
         loop = Loop(RecordedSensors(sensors), stage, TopicLog(writer))
         loop.reset()
@@ -342,12 +345,15 @@ def replay(
                 missing += 1
                 continue
             n_cmp += 1
+            n_entries += len(u_list)
             if ref == u_list:
                 n_exact += 1
             elif len(ref) == len(u_list):
-                max_diff = max(max_diff, float(np.max(np.abs(np.subtract(ref, u_list)))))
+                d = np.abs(np.subtract(ref, u_list))
+                max_diff = max(max_diff, float(np.max(d)))
+                sq_sum += float(d @ d)
             else:
-                max_diff = math.inf
+                max_diff = sq_sum = math.inf
         times = np.array([m.log_time for m in sensors], dtype=np.int64)
         steps = np.diff(times) / TICK_NS
         stamps = np.array([int(m.payload["stamp_ns"]) for m in sensors], dtype=np.int64)
@@ -365,10 +371,37 @@ def replay(
             float(np.std(stamps - times)),
             st.calls,
             ctl_clock.mode,
+            math.sqrt(sq_sum / n_entries) if n_entries else 0.0,
         )
         if writer is not None:  # the replay's own result beside the recording's metadata
             writer.add_metadata("replay", {k: json_value(v) for k, v in result.as_dict().items()})
     return result
+
+
+def replay_corpus(folder, controller_for, any_schema: bool = False, clock: str | None = None) -> list[dict]:
+    """:func:`replay` of every ``*.mcap`` under ``folder`` (sorted, recursively): per file its path,
+    system and the replay's comparison (:meth:`ReplayResult.as_dict`: max and RMS command difference),
+    or ``error`` (one line) for a file that cannot be replayed -- the other files still are.
+    ``controller_for(system_name)`` gives the controller for a recording of that system (the name
+    comes from the recording's ``run`` metadata)."""
+    from sim.errors import DelanError
+
+    files = sorted(Path(folder).rglob("*.mcap"))
+    if not files:
+        raise HilConfigError(f"no .mcap recordings under {folder}")
+    out = []
+    for f in files:
+        row: dict = {"file": str(f)}
+        try:
+            name = read_mcap(f, topics=()).metadata.get("run", {}).get("system")
+            if name is None:
+                raise McapReadError("recording names no system (no 'run' metadata)", path=str(f))
+            row["system"] = name
+            row.update(replay(f, controller_for(name), any_schema=any_schema, clock=clock).as_dict())
+        except DelanError as exc:
+            row["error"] = str(exc).splitlines()[0]
+        out.append(row)
+    return out
 
 
 # ---------------------------------------------------------------------------------------------- glue

@@ -431,6 +431,31 @@ class FleetResult:
     def episodes(self) -> int:
         return self.q.shape[1]
 
+    @classmethod
+    def concat(cls, parts: list[FleetResult]) -> FleetResult:
+        """The results of fleets run apart (parts of one campaign), as one: episodes in order,
+        ``wall_s`` the longest part's."""
+        if len(parts) == 1:
+            return parts[0]
+        offsets = np.cumsum([0] + [p.episodes for p in parts[:-1]])
+        events = [
+            (int(e) + int(o), k, kind, d)
+            for p, o in zip(parts, offsets, strict=True)
+            for e, k, kind, d in p.events
+        ]
+        return cls(
+            parts[0].system,
+            np.concatenate([p.q for p in parts], axis=1),
+            np.concatenate([p.qd for p in parts], axis=1),
+            np.concatenate([p.u for p in parts], axis=1),
+            np.concatenate([p.ticks for p in parts]),
+            [r for p in parts for r in p.stop_reason],
+            np.concatenate([p.controller_calls for p in parts]),
+            np.concatenate([p.overruns for p in parts]),
+            max(p.wall_s for p in parts),
+            events,
+        )
+
     def trace(self, e: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Episode e's ``q, qd [ticks+1, n]`` and ``u [ticks, m]`` (as the single-episode result's)."""
         k = int(self.ticks[e])
@@ -446,15 +471,19 @@ def run_fleet(
     qd0: np.ndarray | None = None,
     faults: FaultSchedule | None = None,
     progress=None,
+    plant: FleetPlant | None = None,
 ) -> FleetResult:
     """Run E episodes together for ``duration_s`` (module docstring). ``controller``: a fleet
     controller (:mod:`hil_emulator.fleet_controllers`) for ``hw.episodes`` episodes; ``q0``, ``qd0``:
     the start (``[n]`` or ``[E, n]``); ``faults``: injected faults; ``progress``: called with the
-    number of ticks done every 50 ticks."""
+    number of ticks done every 50 ticks; ``plant``: the plant (default :class:`FleetPlant` from ``q0``,
+    ``qd0``; e.g. :class:`hil_emulator.fleet_newton.NewtonFleetPlant`), reset before the run."""
     e, n, m = hw.episodes, hw.n, len(hw.joints)
     faults = faults or FaultSchedule.none(e)
     sensor, actuator = FleetSensor(hw), FleetActuator(hw)
-    plant = FleetPlant(hw, q0, np.zeros(n) if qd0 is None else qd0)
+    if plant is None:
+        plant = FleetPlant(hw, q0, np.zeros(n) if qd0 is None else qd0)
+    plant.reset()
     controller.reset()
     controller.warm_up(plant.q)
     k_ticks = int(round(duration_s / DT))

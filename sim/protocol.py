@@ -72,18 +72,27 @@ def terms_at(
 def batched_terms_at(
     model: DynamicsModel, q: list[float], qd: list[float], qd_energy: list[float]
 ) -> tuple[list[list[float]], list[float], float, float]:
-    """:func:`terms_at` by the batched protocol (:func:`batched_terms` at one state)."""
-    a, b, t, v = batched_terms(model, np.array([q]), np.array([qd]), np.array([qd_energy]))
+    """:func:`terms_at` by the batched protocol (:func:`protocol_terms` at one state)."""
+    a, b, t, v = protocol_terms(model, np.array([q]), np.array([qd]), np.array([qd_energy]))
     return a[0].tolist(), b[0].tolist(), float(t[0]), float(v[0])
 
 
 def batched_terms(
     model: DynamicsModel, q: np.ndarray, qd: np.ndarray, qd_energy: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """``(A [B, n, n], b [B, n], T [B], V [B])`` of :func:`terms_at` at B states ``[B, n]`` by the
-    batched protocol: one ``inverse`` at the (n + 1) B states with accelerations 0, e_1 .. e_n (A's
-    columns are the differences to b) and one ``energy`` at ``(q, qd_energy)``. One implementation
-    for one state and for a fleet's states, so both give the same numbers."""
+    """``(A [B, n, n], b [B, n], T [B], V [B])`` of :func:`terms_at` at B states ``[B, n]`` (a fleet's):
+    ``model.terms_batch`` if the model has it (one evaluation), else :func:`protocol_terms`."""
+    fast = getattr(model, "terms_batch", None)
+    return protocol_terms(model, q, qd, qd_energy) if fast is None else fast(q, qd, qd_energy)
+
+
+def protocol_terms(
+    model: DynamicsModel, q: np.ndarray, qd: np.ndarray, qd_energy: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`batched_terms` by the batched protocol: one ``inverse`` at the (n + 1) B states with
+    accelerations 0, e_1 .. e_n (A's columns are the differences to b) and one ``energy`` at
+    ``(q, qd_energy)``. One implementation for one state (:func:`batched_terms_at`) and for a fleet's
+    states, so both give the same numbers."""
     q, qd = np.asarray(q, dtype=np.float64), np.asarray(qd, dtype=np.float64)
     k, n = q.shape
     acc = np.vstack([np.zeros(n), np.eye(n)])  # [n + 1, n]

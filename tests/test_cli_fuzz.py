@@ -177,6 +177,8 @@ COMMANDS: dict[str, tuple[list[str], dict[str, object]]] = {
             "--seed": Int(0, MAX_SEED),
             "--seed-index": Int(0),
             "--reruns": Int(0),
+            "--workers": Int(1, 256),
+            "--plant": "name",
             "--controller": "name",
             "--model": "name",
             "--system": "name",

@@ -32,6 +32,12 @@ from sim import load_system
 
 SHORT_S = 0.6  # s per equivalence episode (300 ticks: the start in stiction, the first swings)
 WILSON_TOL = 5e-4  # the published 3-decimal Wilson bounds
+NEWTON_FORWARD_RTOL = 5e-6  # Newton's float32 terms with per-world parameters vs the float64 tree's
+NEWTON_Q_TOL = (
+    1e-5  # rad: Newton-plant fleet vs rigid-plant fleet, 0.2 s closed loop (measured 1.6e-7 at 0.5 s)
+)
+TERMS_BATCH_RTOL = 1e-12  # a learned model's one-evaluation terms_batch vs the protocol's n + 1 inverses
+WARP_MODEL_Q_TOL = 1e-9  # rad: batched vs single-state float64 kernels of a learned model, 0.3 s closed loop
 
 RANDOM = {
     "mass": Distribution("uniform", (0.9, 1.1)),
@@ -49,6 +55,8 @@ def _campaign(seed: int = 3, faults=()) -> Campaign:
 
 
 def _fleet(system_name: str, kind: str, campaign: Campaign, episodes: int, duration: float):
+    """A fleet of ``episodes`` of the campaign under the controller ``kind`` on the system's nominal
+    model; returns (system, the single-episode controller, [(hardware, plant)], q0, FleetResult)."""
     system = load_system(system_name)
     eps = [episode(campaign, e) for e in range(episodes)]
     built = [episode_hardware(system, campaign, ep) for ep in eps]
@@ -84,6 +92,68 @@ def test_fleet_episode_equals_single_episode_wam_tracking():
     for e, (hw, plant) in enumerate(built):
         single = run_episode(system, ctl, hw, 0.3, plant_model=plant, q0=q0)
         np.testing.assert_array_equal(single.q, result.trace(e)[0])
+
+
+def test_fleet_with_a_learned_warp_model_follows_the_single_episode():
+    import torch
+
+    from learners.registry import build_model
+
+    system = load_system("wam4")
+    camp = _campaign()
+    eps = [episode(camp, e) for e in range(2)]
+    built = [episode_hardware(system, camp, ep) for ep in eps]
+    kw = dict(width=16, depth=2, activation="softplus", continuous=[False] * 4, dtype=torch.float32)
+    model = build_model("delan-structured", 4, [0], **kw).dynamics(0)  # untrained: ID needs no energy
+    ctl = make_controller("id", model, default_hardware(system, seed=0, noise=True), "wam4")
+    fhw = FleetHardware.stack([b[0] for b in built], [b[1] for b in built])
+    q0 = ctl.reference(0.0)[0]
+    res = run_fleet("wam4", fhw, fleet_controller(ctl, 2), 0.3, q0)
+    for e, (hw, plant) in enumerate(built):
+        single = run_episode(system, ctl, hw, 0.3, plant_model=plant, q0=q0)
+        q = res.trace(e)[0]
+        assert single.q.shape == q.shape
+        assert np.abs(single.q - q).max() < WARP_MODEL_Q_TOL
+
+
+@pytest.mark.parametrize("system_name", ["furuta", "cartpole", "wam4"])
+def test_newton_worlds_take_each_episodes_parameters(system_name):
+    from hil_emulator.fleet_newton import NewtonWorlds
+
+    system = load_system(system_name)
+    camp = Campaign(seed=1, randomize={k: RANDOM[k] for k in ("mass", "length")})
+    built = [episode_hardware(system, camp, episode(camp, e)) for e in range(4)]
+    fhw = FleetHardware.stack([b[0] for b in built], [b[1] for b in built])
+    rng = np.random.default_rng(0)
+    q, qd, tau = (rng.uniform(-1, 1, (4, system.n_dof)) for _ in range(3))
+    got = NewtonWorlds(system, fhw.tree, fhw.theta).forward(q, qd, 0.1 * tau)
+    ref = np.concatenate(
+        [p.forward(q[i : i + 1], qd[i : i + 1], 0.1 * tau[i : i + 1]) for i, (_, p) in enumerate(built)]
+    )
+    assert np.abs(got - ref).max() <= NEWTON_FORWARD_RTOL * np.abs(ref).max()
+
+
+def test_newton_plant_fleet_follows_the_rigid_plant_fleet():
+    from hil_emulator.fleet_newton import NewtonFleetPlant
+
+    system, ctl, built, q0, rigid = _fleet("furuta", "energy", _campaign(), 2, 0.2)
+    fhw = FleetHardware.stack([b[0] for b in built], [b[1] for b in built])
+    plant = NewtonFleetPlant(fhw, system, q0, np.zeros(2))
+    newton = run_fleet("furuta", fhw, fleet_controller(ctl, 2), 0.2, q0, plant=plant)
+    assert np.abs(newton.q - rigid.q).max() < NEWTON_Q_TOL
+
+
+@pytest.mark.parametrize("name", ["delan-structured", "delan-structured-bare", "hnn-structured"])
+def test_learned_terms_batch_equals_the_protocol(name):
+    from benchmarks.bench_controller import learned
+    from sim.protocol import batched_terms, protocol_terms
+
+    model = learned(name, "furuta", 16).dynamics(0)
+    rng = np.random.default_rng(0)
+    q, qd = rng.uniform(-1, 1, (40, 2)), rng.uniform(-1, 1, (40, 2))  # 40 > the captured batch sizes
+    qe = qd * [0.0, 1.0]
+    for got, ref in zip(batched_terms(model, q, qd, qe), protocol_terms(model, q, qd, qe), strict=True):
+        assert np.abs(got - ref).max() <= TERMS_BATCH_RTOL * np.abs(ref).max()
 
 
 def test_fleet_episodes_differ_and_rerun_from_seed():
@@ -230,3 +300,33 @@ def test_fleet_cli_writes_outputs_and_rerun_mcaps_match(tmp_path: Path, capsys):
     assert (out / "report.md").exists()
     assert summary["reruns"] and all(r["max_abs_q_diff"] == 0.0 for r in summary["reruns"])
     assert all(Path(r["mcap"]).exists() for r in summary["reruns"])
+
+
+def test_corpus_replay_reports_every_file(tmp_path: Path, capsys):
+    from experiments.cli import main
+
+    folder = tmp_path / "corpus"
+    base = ["hil", "fleet", "--system", "furuta", "--controller", "energy", "--episodes", "2"]
+    assert main([*base, "--duration", "0.3", "--reruns", "2", "--no-progress", "--out", str(folder)]) == 0
+    replay = ["hil", "replay", "--in", str(folder), "--controller", "energy", "--require-identical"]
+    capsys.readouterr()
+    assert main([*replay, "--model", "analytic"]) == 0
+    lines = [json.loads(x) for x in capsys.readouterr().out.strip().splitlines()]
+    assert lines[-1]["files"] == 2 and lines[-1]["identical"] == 2
+    assert main([*replay, "--model", "rigid"]) == 1  # another model: every log shows the change
+    rows = [json.loads(x) for x in capsys.readouterr().out.strip().splitlines()][:-1]
+    assert all(0 < r["max_abs_diff"] < 1e-6 and 0 < r["rms_diff"] <= r["max_abs_diff"] for r in rows)
+    (folder / "mcap" / "broken.mcap").write_bytes(b"not an mcap")
+    assert main([*replay, "--model", "analytic"]) == 1
+    out = [json.loads(x) for x in capsys.readouterr().out.strip().splitlines()]
+    assert out[-1]["errors"] == 1 and out[-1]["identical"] == 2
+    assert "broken.mcap" in next(r["file"] for r in out[:-1] if r["error"])
+
+
+@pytest.mark.parametrize("name", ["fleet-furuta", "fleet-cartpole", "fleet-wam-payload", "fleet-faults"])
+def test_shipped_campaign_files_load(name):
+    import experiments
+
+    path = Path(experiments.__file__).parent / "configs" / f"{name}.toml"
+    camp = load_campaign(None, path) if name == "fleet-faults" else load_campaign(path)
+    assert camp.faults if name == "fleet-faults" else camp.randomize

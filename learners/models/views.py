@@ -35,7 +35,7 @@ from typing import Any
 import numpy as np
 
 from learners.errors import EnergyNotAvailableError, SingularHessianError
-from sim.protocol import batched_inverse_at, batched_terms_at
+from sim.protocol import batched_inverse_at, batched_terms_at, protocol_terms
 
 MAX_CAPTURED_STATES = 16  # states per evaluation up to which WarpDynamics replays a captured call
 
@@ -203,6 +203,7 @@ class WarpDynamics:
         self.single = seed_index is not None
         self.n_seeds = self.warp_model.n_seeds
         self._captured: dict[int, _Captured] = {}
+        self._bigs: dict[int, tuple] = {}  # padded batch size -> buffers (_big)
         self._last: tuple[list, list[np.ndarray]] | None = None  # (q rows, outputs) of the last evaluation
         self.prepare(1)
 
@@ -242,20 +243,28 @@ class WarpDynamics:
             c.call.run()
             out = c.out
         else:
-            import warp as wp
-
-            s, n = self.n_seeds, self.n_dof
-            ins = [q, qd, np.zeros_like(q) if qdd is None else qdd, np.zeros_like(q) if tau is None else tau]
-            ins = [np.ascontiguousarray(np.broadcast_to(x, (s, b, n))) for x in ins]
-            ins = [wp.array(x, dtype=wp.float64) for x in ins]
-            outs = [
-                wp.zeros(shape, dtype=wp.float64)
-                for shape in [(s, b, n)] * 5 + [(s, b, n, n), (s, b), (s, b)]
-            ]
+            ins, ins_np, outs, outs_np = self._big(b)
+            for buf, x in zip(ins_np, (q, qd, qdd, tau), strict=True):
+                buf[:, :b] = 0.0 if x is None else x
             self.warp_model.control(*ins, outs)
-            out = [a.numpy() for a in outs]
+            out = [o[:, :b] for o in outs_np]
         self._last = (q.tolist(), out)
         return out
+
+    def _big(self, b: int):
+        """Input and output buffers (Warp arrays and numpy views) for a batch of more than
+        MAX_CAPTURED_STATES states, padded to the next power of two (a fleet's batch changes from tick
+        to tick) and kept, so a tick allocates nothing; rows past ``b`` hold earlier states."""
+        import warp as wp
+
+        bp = 1 << (b - 1).bit_length()
+        if bp not in self._bigs:
+            s, n = self.n_seeds, self.n_dof
+            ins = [wp.zeros((s, bp, n), dtype=wp.float64) for _ in range(4)]
+            shapes = [(s, bp, n)] * 5 + [(s, bp, n, n), (s, bp), (s, bp)]
+            outs = [wp.zeros(shape, dtype=wp.float64) for shape in shapes]
+            self._bigs[bp] = (ins, [a.numpy() for a in ins], outs, [a.numpy() for a in outs])
+        return self._bigs[bp]
 
     def _cached(self, q: np.ndarray) -> list[np.ndarray] | None:
         """The last evaluation's outputs if it was at exactly these positions, or at one position
@@ -317,6 +326,19 @@ class WarpDynamics:
         rows = zip(qd_energy, h, strict=True)
         t = 0.5 * sum(vi * hij * vj for vi, row in rows for hij, vj in zip(row, qd_energy, strict=True))
         return h, out[4][0, 0].tolist(), t, float(out[7][0, 0])
+
+    def terms_batch(
+        self, q: np.ndarray, qd: np.ndarray, qd_energy: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """:func:`sim.protocol.batched_terms` in one evaluation: ``(H [B, n, n], b = c + g [B, n],
+        T(q, qd_energy) [B], V [B])`` of this seed at B states."""
+        if not self.single:
+            raise ValueError("terms_batch needs one seed: use model.dynamics(k)")
+        out = self._run(self._states(q), self._states(qd), None, None)
+        h = np.array(out[5][0])
+        qe = np.asarray(qd_energy, dtype=np.float64)
+        t = 0.5 * np.einsum("bi,bij,bj->b", qe, h, qe)
+        return h, np.array(out[4][0]), t, np.array(out[7][0])
 
     # ---- DynamicsModel -----------------------------------------------------------------------
     def inverse(self, q, qd, qdd) -> np.ndarray:
@@ -511,6 +533,17 @@ class ActuatedDynamics:
         s = self.s
         a = [[s * x for x in row] for row in h]
         return a, [s * x + f for x, f in zip(b, self._friction_at(qd), strict=True)], s * t, s * v
+
+    def terms_batch(
+        self, q: np.ndarray, qd: np.ndarray, qd_energy: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """``(s H, s (c + g) + f(qd), s T, s V)`` at B states (:func:`sim.protocol.batched_terms`) in
+        one evaluation of the inner model (white-box actuator); with the black-box one by the protocol."""
+        if self.g_nets is not None or not hasattr(self.inner, "terms_batch"):
+            return protocol_terms(self, q, qd, qd_energy)
+        h, b, t, v = self.inner.terms_batch(q, qd, qd_energy)
+        s = self.s
+        return s * h, s * b + self.friction(qd), s * t, s * v
 
     def inverse(self, q, qd, qdd) -> np.ndarray:
         rhs = self.s * _f64(self.inner.inverse(q, qd, qdd)) + self.friction(qd)
