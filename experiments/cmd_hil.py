@@ -471,7 +471,10 @@ def register(subparsers) -> None:
     f.add_argument("--faults", default=None, help="fault-injection TOML ([[fault]] tables)")
     f.add_argument("--seed", type=int, default=None, help="campaign seed (default: the file's, else 0)")
     f.add_argument(
-        "--reruns", type=int, default=20, help="failed episodes re-run alone and recorded to MCAP (at most)"
+        "--reruns",
+        type=int,
+        default=None,
+        help="re-run alone and record to MCAP the first K failed episodes (default: every one)",
     )
     f.add_argument(
         "--out", required=True, help="output folder (episodes.csv, summary.json, report.md, mcap/)"

@@ -1,9 +1,9 @@
 """``delan hil fleet``: a campaign of randomised, fault-injected controller tests in one process.
 
 Composes :mod:`hil_emulator.campaign` (the episodes' draws, hardware and plants),
-:mod:`hil_emulator.fleet` (all episodes stepped together) and the single-episode emulator (failed
-episodes and a few successes re-run alone and recorded to MCAP, which also checks that the re-run
-follows the fleet's trajectory). Writes into ``out_dir``:
+:mod:`hil_emulator.fleet` (all episodes stepped together, split over worker processes) and the
+single-episode emulator (failed episodes and a few successes re-run alone and recorded to MCAP, which
+also checks that the re-run follows the fleet's trajectory). Writes into ``out_dir``:
 
 - ``episodes.csv``: one row per episode (seed, drawn parameters, faults, success, time to upright, peak
   arm angle, stop reason, final energy error, controller calls, deadline overruns);
@@ -11,7 +11,8 @@ follows the fleet's trajectory). Writes into ``out_dir``:
   randomised parameter and with / without each fault; wall time and episodes per second;
 - ``report.md`` and figures (success against each parameter, time-to-upright histogram, the worst
   episodes' traces);
-- ``mcap/episode_<e>.mcap`` for the re-run episodes (replayable alone with ``delan hil replay``).
+- ``mcap/episode_<e>.mcap``: every failed episode and SUCCESS_RERUNS successes re-run alone, faults
+  included (replayable alone with ``delan hil replay``).
 """
 
 from __future__ import annotations
@@ -34,7 +35,6 @@ from hil_emulator.hardware import default_hardware
 from hil_emulator.loop import initial_state
 from sim import load_system
 
-MAX_RERUNS = 20  # failed episodes re-run alone and recorded (at most)
 SUCCESS_RERUNS = 2  # successful ones
 WORST_TRACES = 4  # episodes drawn in the traces figure
 SEQUENTIAL_SAMPLE = 3  # episodes timed alone (single-episode emulator, no recording) for the comparison
@@ -113,7 +113,7 @@ def run_campaign(
     faults: Path | None = None,
     seed: int | None = None,
     seed_index: int | None = None,
-    reruns: int = MAX_RERUNS,
+    reruns: int | None = None,
     progress: bool = True,
     workers: int = 2,
     plant: str = "rigid",
@@ -181,19 +181,9 @@ def run_campaign(
     rows = _rows(campaign, eps, result, metrics, energy_err, labels)
     ok = np.array([r["success"] for r in rows])
     reran = _rerun(
-        system,
-        controller_kind,
-        model_spec,
-        seed_index,
-        duration_s,
-        eps,
-        built,
-        nominal,
-        result,
-        ok,
-        reruns,
-        out_dir,
-    )
+        system_name, campaign, controller_kind, model_spec, seed_index, duration_s, result, ok, reruns,
+        out_dir, workers,
+    )  # fmt: skip
     sequential = _sequential_s(system, ctl, built[:SEQUENTIAL_SAMPLE], nominal, duration_s) * episodes
     summary = {
         "system": system.name,
@@ -278,34 +268,45 @@ def _pool(workers: int):
 
 
 def _rerun(
-    system, kind, model_spec, seed_index, duration_s, eps, built, nominal, result, ok, limit, out_dir
+    system_name, campaign, kind, model_spec, seed_index, duration_s, result, ok, limit, out_dir, workers
 ) -> list[dict]:
-    """Failed episodes (at most ``limit``) and SUCCESS_RERUNS successes without faults, re-run alone
-    and recorded; each with the largest |q| difference to the fleet's trace (the equivalence)."""
-    failed = [e for e in range(len(eps)) if not ok[e] and not eps[e].faults][:limit]
-    good = [e for e in range(len(eps)) if ok[e] and not eps[e].faults][:SUCCESS_RERUNS]
-    out = []
+    """Failed episodes (the first ``limit``; None: all) and SUCCESS_RERUNS successes re-run alone by
+    the single-episode emulator (their hardware, plant and faults) and recorded, in ``workers``
+    processes; each with the largest |q| difference to the fleet's trace (the equivalence)."""
+    failed = [e for e in range(len(ok)) if not ok[e]][:limit]
+    good = [e for e in range(len(ok)) if ok[e]][:SUCCESS_RERUNS]
     (out_dir / "mcap").mkdir(exist_ok=True)
-    for e in failed + good:
-        hw, plant = built[e]
-        path = out_dir / "mcap" / f"episode_{e}.mcap"
-        res, _ = record(
-            system,
-            kind,
-            model_spec,
-            duration_s,
-            path,
-            hardware=hw,
-            plant_model=plant,
-            seed=eps[e].seed,
-            seed_index=seed_index,
-            nominal=nominal,
-        )
+    jobs = {e: str(out_dir / "mcap" / f"episode_{e}.mcap") for e in failed + good}
+    args = (system_name, campaign, kind, model_spec, seed_index, duration_s)
+    with _pool(min(workers, len(jobs))) as pool:
+        if pool is None:
+            qs = {e: _rerun_job(*args, e, path) for e, path in jobs.items()}
+        else:
+            futs = {e: pool.submit(_rerun_job, *args, e, path) for e, path in jobs.items()}
+            qs = {e: f.result() for e, f in futs.items()}
+    out = []
+    for e, path in jobs.items():
         q_f, _, _ = result.trace(e)
-        same_len = res.q.shape == q_f.shape
-        diff = float(np.abs(res.q - q_f).max()) if same_len else math.inf
-        out.append({"episode": e, "mcap": str(path), "success": bool(ok[e]), "max_abs_q_diff": diff})
+        diff = float(np.abs(qs[e] - q_f).max()) if qs[e].shape == q_f.shape else math.inf
+        out.append({"episode": e, "mcap": path, "success": bool(ok[e]), "max_abs_q_diff": diff})
     return out
+
+
+def _rerun_job(system_name, campaign, kind, model_spec, seed_index, duration_s, e, path) -> np.ndarray:
+    """Episode e of the campaign alone, recorded to ``path``; its plant trace ``q``."""
+    from experiments.cli import configure_process
+
+    configure_process()
+    system = load_system(system_name)
+    ep = episode(campaign, e)
+    hw, plant = episode_hardware(system, campaign, ep)
+    nominal = default_hardware(system, seed=0, **campaign.hardware)
+    faults = schedule(campaign, [ep], system.n_dof, len(hw.actuator.joints))
+    res, _ = record(
+        system, kind, model_spec, duration_s, path, hardware=hw, plant_model=plant, seed=ep.seed,
+        seed_index=seed_index, nominal=nominal, faults=faults,
+    )  # fmt: skip
+    return res.q
 
 
 def _write(out_dir: Path, rows: list[dict], summary: dict) -> None:

@@ -103,12 +103,14 @@ def record(
     supervise: float | None = None,
     fallback: str = "hold",
     nominal: Hardware | None = None,
+    faults=None,
 ) -> tuple[EpisodeResult, dict]:
     """Closed-loop episode recorded to ``out_path``; returns the result and its one-line summary dict.
 
     ``nominal``: the hardware the controller is built for (its motor law is the one the controller
     inverts; default ``hardware``: a fleet's re-run episode has randomised hardware and a controller
-    built for the nominal one).
+    built for the nominal one). ``faults``: one episode's fault schedule (a fleet episode's,
+    :meth:`hil_emulator.faults.FaultSchedule.episode`).
 
     ``model_spec`` names the controller's model (:func:`hil_emulator.models.load_model`; a
     checkpoint's seed ``seed_index``, or its seeds' ``ensemble``; ``supervise``, ``fallback``: the
@@ -161,6 +163,7 @@ def record(
                 deadline_ns=deadline_ns,
                 deadline_policy=deadline_policy,
                 clock=ctl_clock,
+                faults=faults,
             )
         except KeyboardInterrupt:
             writer.add_metadata("result", {"interrupted": "true"})

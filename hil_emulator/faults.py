@@ -83,21 +83,36 @@ class FaultSchedule:
     and ``start_s [E]``; ``seeds [E]`` the episodes' seeds (for ``garbage``)."""
 
     def __init__(self, episodes: int, faults=(), masks=(), starts=(), seeds=None, n: int = 0, m: int = 0):
-        self.e = episodes
+        self.e, self.n, self.m = episodes, n, m
         self.items: list[_Active] = []
-        seeds = np.zeros(episodes, dtype=np.int64) if seeds is None else np.asarray(seeds, dtype=np.int64)
-        for i, (f, mask, start) in enumerate(zip(faults, masks, starts, strict=True)):
+        self.seeds = (
+            np.zeros(episodes, dtype=np.int64) if seeds is None else np.asarray(seeds, dtype=np.int64)
+        )
+        for f, mask, start in zip(faults, masks, starts, strict=True):
             mask = np.asarray(mask, dtype=bool)
             s = np.where(mask, np.rint(np.asarray(start, dtype=np.float64) / DT), -1).astype(np.int64)
             end = np.where(mask, s + max(1, int(round(f.duration_s / DT))), -1)
-            width = n if f.target == "sensor" else m
-            item = _Active(f, s, end)
+            self.items.append(_Active(f, s, end))
+        self.reset()
+
+    def reset(self) -> None:
+        """Back to before tick 0: no value held, the garbage streams re-seeded."""
+        for i, item in enumerate(self.items):
+            f = item.fault
+            width = self.n if f.target == "sensor" else self.m
             if f.kind == "garbage":
-                rngs = [np.random.default_rng(int(x) + FAULT_SEED_OFFSET + i) for x in seeds]
-                item.noise = ChunkedDraws(rngs, width, "uniform", mask)
+                rngs = [np.random.default_rng(int(x) + FAULT_SEED_OFFSET + i) for x in self.seeds]
+                item.noise = ChunkedDraws(rngs, width, "uniform", item.start >= 0)
             if f.kind == "stuck":
-                item.held = np.zeros((episodes, width))
-            self.items.append(item)
+                item.held = np.zeros((self.e, width))
+
+    def episode(self, e: int) -> FaultSchedule:
+        """Episode e's faults alone (E = 1): the single-episode emulator's schedule of that episode."""
+        out = FaultSchedule(1, n=self.n, m=self.m, seeds=self.seeds[e : e + 1])
+        for it in self.items:
+            out.items.append(_Active(it.fault, it.start[e : e + 1].copy(), it.end[e : e + 1].copy()))
+        out.reset()
+        return out
 
     @classmethod
     def none(cls, episodes: int) -> FaultSchedule:
@@ -163,3 +178,82 @@ class FaultSchedule:
         for it, on in self._active(k, "actuator"):
             u_eff = self._values(k, it, on, u_eff)
         return u_eff
+
+
+# ------------------------------------------------------------------------------------------ single episode
+
+
+class FaultySensor:
+    """A sensor block (:class:`~hil_emulator.blocks.SensorLink`) with one episode's sensor faults
+    applied to its output (the same :class:`FaultSchedule` code as the fleet's, at E = 1)."""
+
+    def __init__(self, link, schedule: FaultSchedule):
+        self.link, self.schedule = link, schedule
+        self.inputs, self.outputs = link.inputs, link.outputs
+
+    @property
+    def state(self):
+        return self.link.state
+
+    def reset(self):
+        self.schedule.reset()
+        return self.link.reset()
+
+    def update(self, tick: int, inputs):
+        s = dict(self.link.update(tick, inputs))
+        d, y = self.schedule.sensor(tick, np.array([s["delivered"]]), np.asarray(s["y"])[None], None)
+        s["delivered"], s["y"] = bool(d[0]), y[0]
+        return s
+
+
+class FaultyActuator:
+    """An actuator block with one episode's actuator faults applied to its effective command."""
+
+    def __init__(self, actuator, schedule: FaultSchedule):
+        self.actuator, self.schedule = actuator, schedule
+        self.inputs, self.outputs = actuator.inputs, actuator.outputs
+        self.law = actuator.law
+        self.joints = actuator.joints
+
+    @property
+    def state(self):
+        return self.actuator.state
+
+    def reset(self):
+        return self.actuator.reset()
+
+    def update(self, tick: int, inputs):
+        a = self.actuator.update(tick, inputs)
+        return {"u_eff": self.schedule.actuator(tick, np.asarray(a["u_eff"])[None])[0]}
+
+
+class FaultyClock:
+    """A controller clock (:class:`~hil_emulator.clock.ControllerClock`) whose calls during an
+    ``overrun`` fault take longer than the deadline ``deadline_ns`` (on the clock the deadline acts
+    on), so the loop's deadline policy applies (the fleet's: "hold", the previous command stays)."""
+
+    def __init__(self, clock, schedule: FaultSchedule, deadline_ns: int):
+        self.clock, self.schedule, self.deadline_ns = clock, schedule, deadline_ns
+        self.inputs, self.outputs = clock.inputs, clock.outputs
+
+    @property
+    def mode(self) -> str:
+        return self.clock.mode
+
+    @property
+    def state(self):
+        return self.clock.state
+
+    def metadata(self) -> dict[str, str]:
+        return self.clock.metadata()
+
+    def reset(self):
+        return self.clock.reset()
+
+    def update(self, tick: int, inputs):
+        t = dict(self.clock.update(tick, inputs))
+        if self.schedule.overrun(tick)[0]:
+            late = max(t["duration_ns"], self.deadline_ns + 1)
+            t["duration_ns"] = late
+            t["modelled_ns" if self.mode == "virtual" else "measured_ns"] = late
+        return t

@@ -490,6 +490,7 @@ def run_episode(
     deadline_ns: int = TICK_NS,
     deadline_policy: str = "hold",
     clock: ControllerClock | None = None,
+    faults=None,
 ) -> EpisodeResult:
     """Run the closed loop for ``duration_s`` (see the module docstring for the tick order).
 
@@ -499,13 +500,21 @@ def run_episode(
     clock); ``plant_model``: the plant's DynamicsModel (default the robot's float64 rigid-body model,
     :func:`sim.rigid_body.rigid_body_model`, integrated on its single-state path); ``writer``:
     record every topic; ``q0``/``qd0``: the start (default :func:`initial_state`); ``clock``: the
-    controller's clock (default virtual with the default latency). Returns an :class:`EpisodeResult`.
+    controller's clock (default virtual with the default latency); ``faults``: one episode's
+    :class:`~hil_emulator.faults.FaultSchedule` (E = 1) on the sensor, actuator and clock, as a fleet
+    applies it. Returns an :class:`EpisodeResult`.
     """
     n = system.n_dof
     if plant_model is None:
         plant_model = rigid_body_model(system)
     dq0, dqd0 = initial_state(system.name, n)
-    act = hardware.actuator
+    act, link = hardware.actuator, hardware.link
+    clock = clock if clock is not None else ControllerClock()
+    if faults is not None:
+        from hil_emulator.faults import FaultyActuator, FaultyClock, FaultySensor
+
+        act, link = FaultyActuator(act, faults), FaultySensor(link, faults)
+        clock = FaultyClock(clock, faults, deadline_ns)
     plant = PlantBlock(
         plant_model,
         dq0 if q0 is None else q0,
@@ -517,7 +526,7 @@ def run_episode(
     stage = ControllerStage(
         controller, len(act.joints), n, clock=clock, deadline_ns=deadline_ns, policy=deadline_policy
     )
-    loop = Loop(hardware.link, stage, TopicLog(writer), act, hardware.safety, plant)
+    loop = Loop(link, stage, TopicLog(writer), act, hardware.safety, plant)
     n_ticks = int(round(duration_s / DT))
     qs = np.empty((n_ticks + 1, n))
     qds = np.empty((n_ticks + 1, n))

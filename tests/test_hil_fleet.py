@@ -87,6 +87,27 @@ def test_fleet_episode_equals_single_episode_energy(system_name):
         assert single.controller_calls == result.controller_calls[e]
 
 
+FAULTS = (
+    FaultSpec(Fault("sensor", "stuck", start_s=0.1, duration_s=0.05, joint=1), 1.0, (0.05, 0.2)),
+    FaultSpec(Fault("sensor", "garbage", start_s=0.2, duration_s=0.02, joint=0, value=0.3), 0.7),
+    FaultSpec(Fault("sensor", "intermittent", start_s=0.3, duration_s=0.1, period_ticks=3), 0.7),
+    FaultSpec(Fault("actuator", "offset", start_s=0.25, duration_s=0.1, value=0.5), 0.7),
+    FaultSpec(Fault("controller", "overrun", start_s=0.4, duration_s=0.05), 0.7),
+)
+
+
+def test_fleet_episode_with_faults_equals_single_episode_with_its_faults():
+    camp = _campaign(faults=FAULTS)
+    system, ctl, built, q0, result = _fleet("furuta", "energy", camp, 4, SHORT_S)
+    for e, (hw, plant) in enumerate(built):
+        ep = episode(camp, e)
+        faults = schedule(camp, [ep], 2, 1)
+        single = run_episode(system, ctl, hw, SHORT_S, plant_model=plant, q0=q0, faults=faults)
+        np.testing.assert_array_equal(single.q, result.trace(e)[0])
+        assert single.deadline_misses == result.overruns[e]
+    assert result.overruns.sum() > 0  # the overrun fault acted in some episode
+
+
 def test_fleet_episode_equals_single_episode_wam_tracking():
     system, ctl, built, q0, result = _fleet("wam4", "id", _campaign(), 2, 0.3)
     for e, (hw, plant) in enumerate(built):
