@@ -7,7 +7,7 @@ also checks that the re-run follows the fleet's trajectory). Writes into ``out_d
 
 - ``episodes.csv``: one row per episode (seed, drawn parameters, faults, success, time to upright, peak
   arm angle, stop reason, final energy error, controller calls, deadline overruns);
-- ``summary.json``: the success rate with its Wilson 95 % interval, overall, per quartile of each
+- ``summary.json``: the success rate with its Wilson 95 % interval, overall, per value or quartile of each
   randomised parameter and with / without each fault; wall time and episodes per second;
 - ``report.md`` and figures (success against each parameter, time-to-upright histogram, the worst
   episodes' traces);
@@ -39,6 +39,7 @@ SUCCESS_RERUNS = 2  # successful ones
 WORST_TRACES = 4  # episodes drawn in the traces figure
 SEQUENTIAL_SAMPLE = 3  # episodes timed alone (single-episode emulator, no recording) for the comparison
 QUARTILES = 4
+DISCRETE_CELLS = 8  # a parameter with at most this many distinct values gets a cell per value
 
 
 def _tracking(result, e: int, reference) -> dict:
@@ -83,17 +84,22 @@ def _rate(ok: np.ndarray) -> dict:
 
 
 def _cells(campaign: Campaign, eps, ok: np.ndarray, labels: list[str]) -> dict:
-    """Success per quartile of each randomised parameter and with / without each fault."""
+    """Success per cell of each randomised parameter (one per value of a parameter with at most
+    DISCRETE_CELLS values, e.g. delays; else its quartiles) and with / without each fault."""
     cells: dict = {}
     for name in campaign.randomize:
         x = np.array([ep.params[name] for ep in eps])
-        edges = np.unique(np.quantile(x, np.linspace(0, 1, QUARTILES + 1)))
+        values = np.unique(x)
         bins = []
-        for i in range(len(edges) - 1):
-            sel = (x >= edges[i]) & ((x < edges[i + 1]) if i < len(edges) - 2 else (x <= edges[i + 1]))
-            bins.append({"low": float(edges[i]), "high": float(edges[i + 1]), **_rate(ok[sel])})
-        if len(edges) == 1:
-            bins.append({"low": float(edges[0]), "high": float(edges[0]), **_rate(ok)})
+        if len(values) <= DISCRETE_CELLS:
+            for v in values:
+                bins.append({"low": float(v), "high": float(v), **_rate(ok[x == v])})
+        else:
+            edges = np.quantile(x, np.linspace(0, 1, QUARTILES + 1))
+            for i in range(QUARTILES):
+                last = i == QUARTILES - 1
+                sel = (x >= edges[i]) & ((x <= edges[i + 1]) if last else (x < edges[i + 1]))
+                bins.append({"low": float(edges[i]), "high": float(edges[i + 1]), **_rate(ok[sel])})
         cells[name] = bins
     for i, label in enumerate(labels):
         has = np.array([any(fi == i for fi, _ in ep.faults) for ep in eps])

@@ -42,6 +42,7 @@ def _figures(out: Path, summary: dict, rows: list[dict], result, eps, worst: int
                     for r, b in zip(rate, bins, strict=True)
                 ],
             ]
+            err = np.clip(err, 0.0, None)  # the interval's rounding may put a bound a hair past the rate
             ax.errorbar(mid, rate, yerr=err, fmt="o-", capsize=3)
             ax.set_xlabel(name)
             ax.set_ylim(-0.05, 1.05)
@@ -95,14 +96,15 @@ def write_report(out: Path, summary: dict, rows: list[dict], result, eps, worst:
     ]
     if s["randomized"]:
         lines += [
-            "## Success per quartile of each randomised parameter",
+            "## Success per value (a discrete parameter) or quartile of each randomised parameter",
             "",
-            "| parameter | range | success |",
+            "| parameter | value / range | success |",
         ]
         lines += ["|---|---|---|"]
         for name in s["randomized"]:
             for b in s["cells"][name]:
-                lines.append(f"| {name} | {b['low']:.4g} – {b['high']:.4g} | {_pct(b)} |")
+                span = f"{b['low']:.4g}" if b["low"] == b["high"] else f"{b['low']:.4g} – {b['high']:.4g}"
+                lines.append(f"| {name} | {span} | {_pct(b)} |")
         lines.append("")
     if s["faults"]:
         lines += ["## Faults", "", "| fault | with | without |", "|---|---|---|"]

@@ -309,4 +309,5 @@ def wilson(successes: int, trials: int, z: float = Z95) -> tuple[float, float]:
     den = 1.0 + z * z / trials
     mid = (p + z * z / (2 * trials)) / den
     half = z * math.sqrt(p * (1 - p) / trials + z * z / (4 * trials * trials)) / den
-    return max(0.0, mid - half), min(1.0, mid + half)
+    lo, hi = max(0.0, mid - half), min(1.0, mid + half)
+    return min(lo, p), max(hi, p)  # the interval holds the rate (rounding at p = 0 or 1)

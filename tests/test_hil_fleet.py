@@ -351,3 +351,16 @@ def test_shipped_campaign_files_load(name):
     path = Path(experiments.__file__).parent / "configs" / f"{name}.toml"
     camp = load_campaign(None, path) if name == "fleet-faults" else load_campaign(path)
     assert camp.faults if name == "fleet-faults" else camp.randomize
+
+
+def test_report_cells_per_value_of_a_discrete_parameter_and_per_quartile_otherwise():
+    from experiments.fleet import _cells
+
+    camp = Campaign(randomize={"sensor_delay": RANDOM["sensor_delay"], "mass": RANDOM["mass"]})
+    eps = [episode(camp, e) for e in range(40)]
+    ok = np.array([ep.params["sensor_delay"] == 0 for ep in eps])
+    cells = _cells(camp, eps, ok, [])
+    delay = {c["low"]: c for c in cells["sensor_delay"]}
+    assert sorted(delay) == [0.0, 1.0, 2.0]
+    assert delay[0.0]["rate"] == 1.0 and delay[1.0]["rate"] == delay[2.0]["rate"] == 0.0
+    assert len(cells["mass"]) == 4 and sum(c["episodes"] for c in cells["mass"]) == 40
