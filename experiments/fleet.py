@@ -137,15 +137,13 @@ def run_campaign(
     except TypeError as exc:
         raise HilConfigError(f"hardware options: {exc}") from None
     ctl, model_meta = build_controller(system, controller_kind, model_spec, nominal, seed_index)
-    t0 = time.perf_counter()
-    eps = [episode(campaign, e) for e in range(episodes)]
-    built = [episode_hardware(system, campaign, ep) for ep in eps]
     out_dir = Path(out_dir)  # created once everything is checked
     out_dir.mkdir(parents=True, exist_ok=True)
     ticks = int(round(duration_s / DT))
-    parts = np.array_split(np.arange(episodes), max(1, min(workers, episodes)))
+    parts = [[int(i) for i in p] for p in np.array_split(np.arange(episodes), max(1, min(workers, episodes)))]
     bar = tqdm(total=ticks, unit="tick", disable=not progress, desc=f"{episodes} episodes")
     last = [0]
+    t0 = time.perf_counter()
 
     def tick(k: int) -> None:
         bar.update(k - last[0])
@@ -154,23 +152,16 @@ def run_campaign(
         bar.set_postfix(episodes_per_s=f"{rate:.1f}")
 
     job = (system_name, campaign, controller_kind, model_spec, seed_index, duration_s, plant)
-    with _pool(len(parts) - 1) as pool:
-        futs = [pool.submit(_part, *job, [int(i) for i in idx]) for idx in parts[1:]]
-        mine = [int(i) for i in parts[0]]
-        first = _run_part(
-            system,
-            ctl,
-            nominal,
-            campaign,
-            [eps[i] for i in mine],
-            duration_s,
-            plant,
-            tick,
-            [built[i] for i in mine],
-        )
+    with _pool(len(parts) - 1) as pool:  # the workers start first: their imports overlap this part
+        futs = [pool.submit(_part, *job, idx) for idx in parts[1:]]
+        eps = [episode(campaign, e) for e in range(episodes)]
+        built = {e: episode_hardware(system, campaign, eps[e]) for e in parts[0]}
+        mine = [eps[e] for e in parts[0]]
+        first = _run_part(system, ctl, nominal, campaign, mine, duration_s, plant, tick, list(built.values()))
         result = FleetResult.concat([first, *(f.result() for f in futs)])
     bar.close()
     fleet_wall = time.perf_counter() - t0
+    built = [built.get(e) or episode_hardware(system, campaign, eps[e]) for e in range(episodes)]
     if controller_kind == "energy":
         metrics = swing_up_metrics(result)
         for m in metrics:
