@@ -162,18 +162,7 @@ def run_campaign(
     bar.close()
     fleet_wall = time.perf_counter() - t0
     built = [built.get(e) or episode_hardware(system, campaign, eps[e]) for e in range(episodes)]
-    if controller_kind == "energy":
-        metrics = swing_up_metrics(result)
-        for m in metrics:
-            m["success"] = m.pop("swing_up")
-        energy_err = _energy_error(system, [b[1] for b in built], result)
-    else:
-        ref = getattr(ctl, "reference", None)
-        metrics = [
-            _tracking(result, e, ref) if ref is not None else {"success": result.stop_reason[e] is None}
-            for e in range(episodes)
-        ]
-        energy_err = np.full(episodes, math.nan)
+    metrics, energy_err = _metrics(system, controller_kind, ctl, result, [b[1] for b in built])
     labels = [fs.fault.label for fs in campaign.faults]
     rows = _rows(campaign, eps, result, metrics, energy_err, labels)
     ok = np.array([r["success"] for r in rows])
@@ -206,6 +195,22 @@ def run_campaign(
 
     write_report(out_dir, summary, rows, result, eps, WORST_TRACES)
     return summary
+
+
+def _metrics(system, kind: str, ctl, result: FleetResult, plants) -> tuple[list[dict], np.ndarray]:
+    """Per episode its success and measures (a swing-up's or a tracker's), and the final energy error
+    (J; NaN for a tracker)."""
+    if kind == "energy":
+        metrics = swing_up_metrics(result)
+        for m in metrics:
+            m["success"] = m.pop("swing_up")
+        return metrics, _energy_error(system, plants, result)
+    ref = getattr(ctl, "reference", None)
+    metrics = [
+        _tracking(result, e, ref) if ref is not None else {"success": result.stop_reason[e] is None}
+        for e in range(result.episodes)
+    ]
+    return metrics, np.full(result.episodes, math.nan)
 
 
 def _run_part(
