@@ -237,6 +237,7 @@ def _fleet(args) -> int:
         progress=not args.no_progress,
         workers=args.workers,
         plant=args.plant,
+        ensemble=args.ensemble,
     )
     rate = summary["success"]
     _print(
@@ -465,6 +466,11 @@ def register(subparsers) -> None:
     f.add_argument("--controller", required=True, choices=_CONTROLLERS)
     f.add_argument("--model", default="analytic", help=f"the controller's model: {_MODEL_HELP}")
     seed_index(f)
+    f.add_argument(
+        "--ensemble",
+        action="store_true",
+        help="with a checkpoint --model of S seeds: episode e runs seed e mod S (success per seed)",
+    )
     f.add_argument("--episodes", type=int, default=64)
     f.add_argument("--duration", type=float, default=10.0, help="seconds per episode")
     f.add_argument("--randomize", default=None, help="randomisation TOML (hil_emulator.campaign)")

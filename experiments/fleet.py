@@ -33,6 +33,7 @@ from hil_emulator.fleet import FleetHardware, FleetResult, run_fleet, swing_up_m
 from hil_emulator.fleet_controllers import fleet_controller
 from hil_emulator.hardware import default_hardware
 from hil_emulator.loop import initial_state
+from hil_emulator.models import checkpoint_seeds
 from sim import load_system
 
 SUCCESS_RERUNS = 2  # successful ones
@@ -83,12 +84,14 @@ def _rate(ok: np.ndarray) -> dict:
     return {"episodes": n, "successes": k, "rate": k / n if n else None, "wilson95": [lo, hi]}
 
 
-def _cells(campaign: Campaign, eps, ok: np.ndarray, labels: list[str]) -> dict:
+def _cells(campaign: Campaign, eps, ok: np.ndarray, labels: list[str], groups=None) -> dict:
     """Success per cell of each randomised parameter (one per value of a parameter with at most
-    DISCRETE_CELLS values, e.g. delays; else its quartiles) and with / without each fault."""
+    DISCRETE_CELLS values, e.g. delays; else its quartiles), of each of ``groups`` (name -> a value
+    per episode, e.g. the model seed) and with / without each fault."""
     cells: dict = {}
-    for name in campaign.randomize:
-        x = np.array([ep.params[name] for ep in eps])
+    values_of = {name: [ep.params[name] for ep in eps] for name in campaign.randomize}
+    for name, x in {**values_of, **(groups or {})}.items():
+        x = np.asarray(x, dtype=np.float64)
         values = np.unique(x)
         bins = []
         if len(values) <= DISCRETE_CELLS:
@@ -123,11 +126,14 @@ def run_campaign(
     progress: bool = True,
     workers: int = 2,
     plant: str = "rigid",
+    ensemble: bool = False,
 ) -> dict:
     """Run the campaign (module docstring) and return its summary. ``workers``: processes the
     episodes are split over (contiguous parts, this process runs the first with the progress bar;
     episodes are independent, so the split changes no number); ``plant``: "rigid" (the float64 tree
-    kernels, batched) or "newton" (:mod:`hil_emulator.fleet_newton`)."""
+    kernels, batched) or "newton" (:mod:`hil_emulator.fleet_newton`); ``ensemble``: episode e runs
+    seed e mod S of the checkpoint ``model_spec`` (S seeds; the summary gives each seed's success),
+    else every episode seed ``seed_index``."""
     from tqdm import tqdm
 
     system = load_system(system_name)
@@ -136,38 +142,56 @@ def run_campaign(
         nominal = default_hardware(system, seed=0, **campaign.hardware)
     except TypeError as exc:
         raise HilConfigError(f"hardware options: {exc}") from None
-    ctl, model_meta = build_controller(system, controller_kind, model_spec, nominal, seed_index)
+    n_seeds = checkpoint_seeds(model_spec) if ensemble else None
+    if ensemble and seed_index is not None:
+        raise HilConfigError("an ensemble campaign runs every seed of the checkpoint: give no seed index")
+    seed_of = [e % n_seeds if n_seeds else seed_index for e in range(episodes)]
+    ctl, model_meta = build_controller(system, controller_kind, model_spec, nominal, seed_of[0])
+    if ensemble:
+        model_meta = {**model_meta, "model_seed_index": "e mod S", "model_seeds": str(n_seeds)}
     out_dir = Path(out_dir)  # created once everything is checked
     out_dir.mkdir(parents=True, exist_ok=True)
     ticks = int(round(duration_s / DT))
-    parts = [[int(i) for i in p] for p in np.array_split(np.arange(episodes), max(1, min(workers, episodes)))]
-    bar = tqdm(total=ticks, unit="tick", disable=not progress, desc=f"{episodes} episodes")
-    last = [0]
+    plan = _assign(seed_of, max(1, min(workers, episodes)))
+    mine = plan[0]  # this process's jobs; the bar follows them (the workers run alike)
+    bar = tqdm(total=ticks * len(mine), unit="tick", disable=not progress, desc=f"{episodes} episodes")
+    done = [0, 0]  # ticks of finished jobs, ticks shown
     t0 = time.perf_counter()
 
     def tick(k: int) -> None:
-        bar.update(k - last[0])
-        last[0] = k
-        rate = episodes * k * DT / max(time.perf_counter() - t0, 1e-9) / duration_s
+        shown = done[0] + k
+        bar.update(shown - done[1])
+        done[1] = shown
+        rate = episodes * shown / len(mine) * DT / max(time.perf_counter() - t0, 1e-9) / duration_s
         bar.set_postfix(episodes_per_s=f"{rate:.1f}")
 
-    job = (system_name, campaign, controller_kind, model_spec, seed_index, duration_s, plant)
-    with _pool(len(parts) - 1) as pool:  # the workers start first: their imports overlap this part
-        futs = [pool.submit(_part, *job, idx) for idx in parts[1:]]
+    job = (system_name, campaign, controller_kind, model_spec, duration_s, plant)
+    with _pool(len(plan) - 1) as pool:  # the workers start first: their imports overlap this part
+        futs = [pool.submit(_part, *job, jobs) for jobs in plan[1:]]
         eps = [episode(campaign, e) for e in range(episodes)]
-        built = {e: episode_hardware(system, campaign, eps[e]) for e in parts[0]}
-        mine = [eps[e] for e in parts[0]]
-        first = _run_part(system, ctl, nominal, campaign, mine, duration_s, plant, tick, list(built.values()))
-        result = FleetResult.concat([first, *(f.result() for f in futs)])
+        built = {e: episode_hardware(system, campaign, eps[e]) for _, idx in mine for e in idx}
+        parts = []
+        for seed, idx in mine:
+            c = ctl
+            if seed != seed_of[0]:
+                c, _ = build_controller(system, controller_kind, model_spec, nominal, seed)
+            jobs_eps, jobs_built = [eps[e] for e in idx], [built[e] for e in idx]
+            res = _run_part(system, c, nominal, campaign, jobs_eps, duration_s, plant, tick, jobs_built)
+            parts.append((idx, res))
+            done[0] += ticks
+        result = FleetResult.merge([*parts, *(p for f in futs for p in f.result())])
     bar.close()
     fleet_wall = time.perf_counter() - t0
     built = [built.get(e) or episode_hardware(system, campaign, eps[e]) for e in range(episodes)]
     metrics, energy_err = _metrics(system, controller_kind, ctl, result, [b[1] for b in built])
     labels = [fs.fault.label for fs in campaign.faults]
     rows = _rows(campaign, eps, result, metrics, energy_err, labels)
+    if ensemble:
+        for r in rows:
+            r["model_seed_index"] = seed_of[r["episode"]]
     ok = np.array([r["success"] for r in rows])
     reran = _rerun(
-        system_name, campaign, controller_kind, model_spec, seed_index, duration_s, result, ok, reruns,
+        system_name, campaign, controller_kind, model_spec, seed_of, duration_s, result, ok, reruns,
         out_dir, workers,
     )  # fmt: skip
     sequential = _sequential_s(system, ctl, built[:SEQUENTIAL_SAMPLE], nominal, duration_s) * episodes
@@ -182,7 +206,7 @@ def run_campaign(
         "randomized": sorted(campaign.randomize),
         "faults": labels,
         "success": _rate(ok),
-        "cells": _cells(campaign, eps, ok, labels),
+        "cells": _cells(campaign, eps, ok, labels, {"model seed": seed_of} if ensemble else {}),
         "fleet_wall_s": round(fleet_wall, 2),
         "episodes_per_s": round(episodes / fleet_wall, 2),
         "real_time_factor": round(episodes * duration_s / fleet_wall, 1),
@@ -233,16 +257,39 @@ def _run_part(
     return run_fleet(system.name, fhw, fleet, duration_s, q0, faults=sched, progress=progress, plant=worlds)
 
 
-def _part(system_name, campaign, kind, model_spec, seed_index, duration_s, plant, indices) -> FleetResult:
-    """A worker process's part of the campaign: episodes ``indices``."""
+def _part(
+    system_name, campaign, kind, model_spec, duration_s, plant, jobs
+) -> list[tuple[list[int], FleetResult]]:
+    """A worker process's share of the campaign: ``jobs`` [(model seed index, episode indices)], one
+    fleet each."""
     from experiments.cli import configure_process
 
     configure_process()
     system = load_system(system_name)
     nominal = default_hardware(system, seed=0, **campaign.hardware)
-    ctl, _ = build_controller(system, kind, model_spec, nominal, seed_index)
-    eps = [episode(campaign, e) for e in indices]
-    return _run_part(system, ctl, nominal, campaign, eps, duration_s, plant)
+    out = []
+    for seed, idx in jobs:
+        ctl, _ = build_controller(system, kind, model_spec, nominal, seed)
+        eps = [episode(campaign, e) for e in idx]
+        out.append((idx, _run_part(system, ctl, nominal, campaign, eps, duration_s, plant)))
+    return out
+
+
+def _assign(seed_of: list, processes: int) -> list[list[tuple[int | None, list[int]]]]:
+    """Per process its jobs [(seed index, episodes)]: one model seed for all (contiguous parts), or
+    the seeds' groups of episodes dealt out round-robin (their episodes split where there are fewer
+    seeds than processes)."""
+    seeds = sorted(set(seed_of), key=lambda s: -1 if s is None else s)
+    groups = [(s, [e for e, x in enumerate(seed_of) if x == s]) for s in seeds]
+    if len(groups) < processes:  # split each group to keep every process busy
+        per = -(-processes // len(groups))
+        groups = [
+            (s, [int(e) for e in part]) for s, idx in groups for part in np.array_split(idx, per) if len(part)
+        ]
+    plan: list[list] = [[] for _ in range(min(processes, len(groups)))]
+    for i, g in enumerate(groups):
+        plan[i % len(plan)].append(g)
+    return plan
 
 
 def _sequential_s(system, ctl, built, nominal, duration_s: float) -> float:
@@ -270,7 +317,7 @@ def _pool(workers: int):
 
 
 def _rerun(
-    system_name, campaign, kind, model_spec, seed_index, duration_s, result, ok, limit, out_dir, workers
+    system_name, campaign, kind, model_spec, seed_of, duration_s, result, ok, limit, out_dir, workers
 ) -> list[dict]:
     """Failed episodes (the first ``limit``; None: all) and SUCCESS_RERUNS successes re-run alone by
     the single-episode emulator (their hardware, plant and faults) and recorded, in ``workers``
@@ -279,12 +326,14 @@ def _rerun(
     good = [e for e in range(len(ok)) if ok[e]][:SUCCESS_RERUNS]
     (out_dir / "mcap").mkdir(exist_ok=True)
     jobs = {e: str(out_dir / "mcap" / f"episode_{e}.mcap") for e in failed + good}
-    args = (system_name, campaign, kind, model_spec, seed_index, duration_s)
-    with _pool(min(workers, len(jobs))) as pool:
+    args = (system_name, campaign, kind, model_spec)
+    with _pool(0 if workers <= 1 else min(workers, len(jobs))) as pool:  # one: in this process
         if pool is None:
-            qs = {e: _rerun_job(*args, e, path) for e, path in jobs.items()}
+            qs = {e: _rerun_job(*args, seed_of[e], duration_s, e, path) for e, path in jobs.items()}
         else:
-            futs = {e: pool.submit(_rerun_job, *args, e, path) for e, path in jobs.items()}
+            futs = {
+                e: pool.submit(_rerun_job, *args, seed_of[e], duration_s, e, path) for e, path in jobs.items()
+            }
             qs = {e: f.result() for e, f in futs.items()}
     out = []
     for e, path in jobs.items():

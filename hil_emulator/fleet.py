@@ -432,27 +432,33 @@ class FleetResult:
         return self.q.shape[1]
 
     @classmethod
-    def concat(cls, parts: list[FleetResult]) -> FleetResult:
-        """The results of fleets run apart (parts of one campaign), as one: episodes in order,
-        ``wall_s`` the longest part's."""
-        if len(parts) == 1:
-            return parts[0]
-        offsets = np.cumsum([0] + [p.episodes for p in parts[:-1]])
-        events = [
-            (int(e) + int(o), k, kind, d)
-            for p, o in zip(parts, offsets, strict=True)
-            for e, k, kind, d in p.events
-        ]
+    def merge(cls, parts: list[tuple[list[int], FleetResult]]) -> FleetResult:
+        """The results of fleets run apart (parts of one campaign: each with its campaign episode
+        indices), as one in episode-index order; ``wall_s`` the longest part's."""
+        if len(parts) == 1 and parts[0][0] == sorted(parts[0][0]):
+            return parts[0][1]
+        index = np.concatenate([np.asarray(i, dtype=np.int64) for i, _ in parts])
+        order = np.argsort(index, kind="stable")
+        rank = np.empty_like(order)
+        rank[order] = np.arange(len(order))  # position of each part row in the merged result
+        results = [r for _, r in parts]
+        offsets = np.cumsum([0] + [r.episodes for r in results[:-1]])
+        events = sorted(
+            (int(rank[int(e) + int(o)]), k, kind, d)
+            for r, o in zip(results, offsets, strict=True)
+            for e, k, kind, d in r.events
+        )
+        reasons = [x for r in results for x in r.stop_reason]
         return cls(
-            parts[0].system,
-            np.concatenate([p.q for p in parts], axis=1),
-            np.concatenate([p.qd for p in parts], axis=1),
-            np.concatenate([p.u for p in parts], axis=1),
-            np.concatenate([p.ticks for p in parts]),
-            [r for p in parts for r in p.stop_reason],
-            np.concatenate([p.controller_calls for p in parts]),
-            np.concatenate([p.overruns for p in parts]),
-            max(p.wall_s for p in parts),
+            results[0].system,
+            np.concatenate([r.q for r in results], axis=1)[:, order],
+            np.concatenate([r.qd for r in results], axis=1)[:, order],
+            np.concatenate([r.u for r in results], axis=1)[:, order],
+            np.concatenate([r.ticks for r in results])[order],
+            [reasons[i] for i in order],
+            np.concatenate([r.controller_calls for r in results])[order],
+            np.concatenate([r.overruns for r in results])[order],
+            max(r.wall_s for r in results),
             events,
         )
 

@@ -34,6 +34,18 @@ def checkpoint_path(spec: str) -> Path | None:
     return None
 
 
+def checkpoint_seeds(spec: str) -> int:
+    """The number of stacked seeds of the checkpoint ``spec`` names (HilConfigError if it names none;
+    the learners' CheckpointError for an unreadable file)."""
+    ckpt = checkpoint_path(spec)
+    if ckpt is None:
+        raise HilConfigError(f"the seeds of a model are a checkpoint's, and {spec!r} is none")
+    from learners.training import load_trained  # torch: only for a checkpoint
+
+    stacked, _ = load_trained(ckpt)
+    return int(stacked.S)
+
+
 def load_model(
     spec: str, system, seed_index: int | None = None, ensemble: bool = False
 ) -> tuple[object, dict[str, str]]:

@@ -254,6 +254,7 @@ INPUT_CASES = [
     ([*FLEET, "--randomize", "{missing}.toml", "--out", "{run}"], "not found"),
     ([*FLEET, "--faults", "{bad_toml}", "--out", "{run}"], "fault file"),
     ([*FLEET, "--system", "wam4", "--controller", "energy", "--out", "{run}"], "furuta and cartpole"),
+    ([*FLEET, "--ensemble", "--out", "{run}"], "is none"),
     (["hil", "dataset", "--in", "{missing}.mcap", "--out", "{out_npz}"], "cannot read"),
     (["sweep", "{missing}.toml", "--out", "{run}"], "not found"),
     # commands whose range checks are not in this module's care: parse-level errors only

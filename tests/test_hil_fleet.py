@@ -364,3 +364,27 @@ def test_report_cells_per_value_of_a_discrete_parameter_and_per_quartile_otherwi
     assert sorted(delay) == [0.0, 1.0, 2.0]
     assert delay[0.0]["rate"] == 1.0 and delay[1.0]["rate"] == delay[2.0]["rate"] == 0.0
     assert len(cells["mass"]) == 4 and sum(c["episodes"] for c in cells["mass"]) == 40
+
+
+def test_ensemble_campaign_runs_seed_e_mod_s_and_reruns_each_with_its_seed(tmp_path: Path):
+    from cli_helpers import save_uniform_set
+
+    from experiments.fleet import run_campaign
+    from learners.training import Trainer, make_config
+    from sim.datasets import load_dataset
+
+    data = load_dataset(save_uniform_set(tmp_path / "wam.npz", "wam4", samples=64))
+    ckpt = tmp_path / "model.ckpt"
+    cfg = make_config(
+        "wam4", None, model="delan-structured", seeds=[0, 1], epochs=1, width=16, depth=2,
+        batch_size=32, progress=False, val_every=0,
+    )  # fmt: skip
+    Trainer(cfg, data.arrays, checkpoint_path=ckpt).run()
+    s = run_campaign(
+        "wam4", "id", str(ckpt), 4, 0.2, tmp_path / "fleet", ensemble=True, progress=False, workers=1
+    )
+    assert s["model_seeds"] == "2" and [c["low"] for c in s["cells"]["model seed"]] == [0.0, 1.0]
+    rows = (tmp_path / "fleet" / "episodes.csv").read_text().splitlines()
+    col = rows[0].split(",").index("model_seed_index")
+    assert [int(float(r.split(",")[col])) for r in rows[1:]] == [0, 1, 0, 1]
+    assert s["reruns"] and all(r["max_abs_q_diff"] < WARP_MODEL_Q_TOL for r in s["reruns"])
