@@ -94,14 +94,15 @@ def write_report(out: Path, summary: dict, rows: list[dict], result, eps, worst:
         f"**Success: {_pct(s['success'])}** (rate, Wilson 95 % interval, successes/episodes)",
         "",
     ]
-    if s["randomized"]:
+    groups = [k for k in s["cells"] if not k.startswith("fault: ") and k not in s["randomized"]]
+    if s["randomized"] or groups:  # groups: the model seed of an ensemble campaign
         lines += [
             "## Success per value (a discrete parameter) or quartile of each randomised parameter",
             "",
             "| parameter | value / range | success |",
         ]
         lines += ["|---|---|---|"]
-        for name in s["randomized"]:
+        for name in [*groups, *s["randomized"]]:
             for b in s["cells"][name]:
                 span = f"{b['low']:.4g}" if b["low"] == b["high"] else f"{b['low']:.4g} – {b['high']:.4g}"
                 lines.append(f"| {name} | {span} | {_pct(b)} |")

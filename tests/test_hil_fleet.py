@@ -388,3 +388,4 @@ def test_ensemble_campaign_runs_seed_e_mod_s_and_reruns_each_with_its_seed(tmp_p
     col = rows[0].split(",").index("model_seed_index")
     assert [int(float(r.split(",")[col])) for r in rows[1:]] == [0, 1, 0, 1]
     assert s["reruns"] and all(r["max_abs_q_diff"] < WARP_MODEL_Q_TOL for r in s["reruns"])
+    assert "| model seed | 1 |" in (tmp_path / "fleet" / "report.md").read_text()
