@@ -19,7 +19,12 @@ Modules:
   ``run_episode``.
 - :mod:`hil_emulator.hardware`: the blocks per system (``default_hardware``), ``make_controller``.
 - :mod:`hil_emulator.models`: the controller's model from a name or a trained checkpoint.
-- :mod:`hil_emulator.emulator`: ``record`` and ``replay``.
+- :mod:`hil_emulator.emulator`: ``record``, ``replay`` and ``replay_corpus`` (every recording of a folder).
+- :mod:`hil_emulator.streams`: per-episode random streams drawn in chunks (the blocks' randomness).
+- :mod:`hil_emulator.fleet` / :mod:`hil_emulator.fleet_controllers` / :mod:`hil_emulator.fleet_newton`:
+  fleet mode (E episodes stepped together on arrays: the blocks' laws, the batched float64 tree plant
+  or Newton's replicated worlds, batched controllers); :mod:`hil_emulator.campaign`: randomised
+  hardware and faults per episode from TOML; :mod:`hil_emulator.faults`: the injected faults.
 - :mod:`hil_emulator.mcap_writer` / :mod:`hil_emulator.mcap_io` / :mod:`hil_emulator.mcap_salvage`:
   MCAP writer, strict reader, salvage.
 - :mod:`hil_emulator.pipeline`: MCAP -> zero-phase low-pass -> finite differences -> data set.
@@ -50,7 +55,8 @@ _LAZY = {  # submodule: the names it exports, imported on first access
         "ZeroController",
         "wam_reference",
     ),
-    "emulator": ("RecordedSensors", "ReplayResult", "record", "replay"),
+    "campaign": ("Campaign", "episode", "episode_hardware", "load_campaign", "schedule", "wilson"),
+    "emulator": ("RecordedSensors", "ReplayResult", "record", "replay", "replay_corpus"),
     "errors": (
         "EnergyNotAvailableError",
         "HilConfigError",
@@ -64,6 +70,10 @@ _LAZY = {  # submodule: the names it exports, imported on first access
         "McapTruncatedError",
         "ModelMismatchError",
     ),
+    "faults": ("Fault", "FaultSchedule"),
+    "fleet": ("FleetHardware", "FleetResult", "run_fleet"),
+    "fleet_controllers": ("fleet_controller",),
+    "fleet_newton": ("NewtonFleetPlant",),
     "hardware": ("Hardware", "default_hardware", "make_controller"),
     "loop": ("ControllerStage", "EpisodeResult", "Loop", "PlantBlock", "run_episode", "run_tick"),
     "mcap_io": ("LENIENT_SCHEMAS", "TICK_NS", "TOPIC_SCHEMAS", "McapLog", "McapMessage", "read_mcap"),
