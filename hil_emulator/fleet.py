@@ -29,7 +29,6 @@ single-state kernel alone: equal to float64 rounding, see ``tests/test_hil_fleet
 
 from __future__ import annotations
 
-import math
 import time
 from dataclasses import dataclass, field
 
@@ -61,7 +60,8 @@ class FleetHardware:
     ``u_max [E, m]``, ``dead_band [E]``, ``actuator_delay`` (ticks, one for all episodes), motor law
     ``g_u, g_v [E]``. Friction: ``F_s, F_c, v_s [E, n]``, ``dv`` (one for all; ``F_s = 0`` everywhere
     without friction). Safety: ``q_lo, q_hi [E, n]``, ``qd_max [E, n]``, ``u_limit [E, m]`` with
-    ``stop_on_command_limit``. Plant: ``theta [E, P]`` of one tree, ``substeps``.
+    ``stop_on_command_limit`` (a vectorised screen), ``safety`` the episodes' Safety blocks (which
+    word the reasons). Plant: ``theta [E, P]`` of one tree, ``substeps``.
     """
 
     n: int
@@ -89,7 +89,7 @@ class FleetHardware:
     qd_max: np.ndarray
     u_limit: np.ndarray
     stop_on_command_limit: bool
-    joint_names: tuple[str, ...]
+    safety: tuple
     theta: np.ndarray
     tree: object
     substeps: int
@@ -149,7 +149,7 @@ class FleetHardware:
             qd_max=_stack(np.broadcast_to(s.qd_limits, (n,)) for s in safety),
             u_limit=_stack(lims),
             stop_on_command_limit=bool(safety[0].stop_on_command_limit),
-            joint_names=tuple(safety[0].joint_names),
+            safety=tuple(safety),
             theta=_stack(p.theta for p in plants),
             tree=tree,
             substeps=int(h0.substeps),
@@ -262,36 +262,16 @@ class FleetActuator:
 
 def safety_stops(hw: FleetHardware, q: np.ndarray, qd: np.ndarray, u: np.ndarray) -> list[str | None]:
     """Per episode the :class:`~hil_emulator.blocks.Safety` stop reason at ``(q, qd)`` with the last
-    command ``u`` (None: go on); the same checks in the same order, with the same messages."""
+    command ``u`` (None: go on): a vectorised screen, then the episode's Safety block for the flagged."""
     finite = np.isfinite(q) & np.isfinite(qd)
     bad = ~finite | (q < hw.q_lo) | (q > hw.q_hi) | (np.abs(qd) > hw.qd_max)
     over = np.zeros(q.shape[0], dtype=bool)
     if hw.stop_on_command_limit:
         over = ~(np.abs(u) <= hw.u_limit).all(1)
     out: list[str | None] = [None] * q.shape[0]
-    for e in np.flatnonzero(bad.any(1) | over):
-        out[e] = _stop_reason(hw, e, q[e].tolist(), qd[e].tolist(), u[e].tolist())
+    for e in np.flatnonzero(bad.any(1) | over):  # the episode's own Safety block words the reason
+        out[e] = hw.safety[e].update(0, {"q": q[e], "qd": qd[e], "u": u[e]})["stop"]
     return out
-
-
-def _stop_reason(hw: FleetHardware, e: int, q: list, qd: list, u: list) -> str | None:
-    names = hw.joint_names
-
-    def name(j: int) -> str:
-        return names[j] if j < len(names) else f"joint {j}"
-
-    lo, hi, vmax = hw.q_lo[e].tolist(), hw.q_hi[e].tolist(), hw.qd_max[e].tolist()
-    for j, (x, v) in enumerate(zip(q, qd, strict=True)):
-        if not (math.isfinite(x) and math.isfinite(v)):
-            return f"plant state is not finite ({name(j)})"
-        if x < lo[j] or x > hi[j]:
-            return f"position limit: {name(j)} = {x:.4g} outside [{lo[j]:.4g}, {hi[j]:.4g}]"
-        if abs(v) > vmax[j]:
-            return f"velocity limit: |{name(j)}'| = {abs(v):.4g} > {vmax[j]:.4g}"
-    for j, x in enumerate(u):
-        if not abs(x) <= hw.u_limit[e, j]:
-            return f"command limit: |u[{j}]| = {abs(x):.4g} > {hw.u_limit[e, j]:.4g}"
-    return None
 
 
 # ---------------------------------------------------------------------------------------------- plant

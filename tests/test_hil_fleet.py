@@ -108,6 +108,28 @@ def test_fleet_episode_with_faults_equals_single_episode_with_its_faults():
     assert result.overruns.sum() > 0  # the overrun fault acted in some episode
 
 
+def test_fleet_safety_stop_equals_the_single_episodes():
+    from dataclasses import replace
+
+    system = load_system("furuta")
+    camp = _campaign()
+    built = [episode_hardware(system, camp, episode(camp, e)) for e in range(3)]
+    low = [np.array([2.0, 2.0]), np.array([50.0, 50.0]), np.array([3.0, 50.0])]  # rad/s: two stop early
+    built = [
+        (replace(hw, safety=replace(hw.safety, qd_limits=v)), p)
+        for (hw, p), v in zip(built, low, strict=True)
+    ]
+    ctl = make_controller("energy", system.analytic(), default_hardware(system, seed=0, noise=True), "furuta")
+    fhw = FleetHardware.stack([b[0] for b in built], [b[1] for b in built])
+    res = run_fleet("furuta", fhw, fleet_controller(ctl, 3), SHORT_S, np.zeros(2))
+    assert res.stop_reason[0] and res.stop_reason[1] is None and res.stop_reason[2]
+    for e, (hw, plant) in enumerate(built):
+        single = run_episode(system, ctl, hw, SHORT_S, plant_model=plant, q0=np.zeros(2))
+        assert single.stop_reason == res.stop_reason[e] and single.ticks == res.ticks[e]
+        np.testing.assert_array_equal(single.q, res.trace(e)[0])
+        np.testing.assert_array_equal(single.u, res.trace(e)[2])
+
+
 def test_fleet_episode_equals_single_episode_wam_tracking():
     system, ctl, built, q0, result = _fleet("wam4", "id", _campaign(), 2, 0.3)
     for e, (hw, plant) in enumerate(built):
