@@ -118,13 +118,6 @@ class FaultSchedule:
     def none(cls, episodes: int) -> FaultSchedule:
         return cls(episodes)
 
-    def labels(self) -> list[str]:
-        return [it.fault.label for it in self.items]
-
-    def has(self, i: int) -> np.ndarray:
-        """``[E]``: the episodes that have fault ``i``."""
-        return self.items[i].start >= 0
-
     def _active(self, k: int, target: str):
         for it in self.items:
             if it.fault.target == target:
