@@ -115,6 +115,40 @@ class StackedMLP(torch.nn.Module):
                 h = activation_derivs(self.activation, h, 0)[0]
         return h
 
+    def gradient_hvp(self, x: torch.Tensor, u: torch.Tensor | None = None) -> tuple[torch.Tensor, ...]:
+        """Value, input gradient and Hessian-vector product of a scalar-output network.
+
+        ``x, u [S, B, d] -> (y [S, B], g = dy/dx [S, B, d], H u = (d2y/dx2) u [S, B, d])``: the
+        reverse pass for g with its directional derivative along u carried beside it (forward over
+        reverse), every layer a batched matmul. An Euler-Lagrange residual ``L_vv qdd + L_vq qd``
+        is one such product, so it costs a few network passes instead of the full Hessian's
+        ``d x len(rows)`` tangents (:meth:`derivatives`). ``u=None``: the gradient alone (H u is
+        None), one reverse pass instead of d forward tangents."""
+        if self.weights[-1].shape[-1] != 1:
+            raise ValueError("gradient_hvp needs a scalar-output network")
+        last = len(self.weights) - 1
+        h, hd, cache = x, u, []
+        for k in range(last):
+            w = self._layer_weight(k)
+            a = torch.baddbmm(self._layer_bias(k).unsqueeze(1), h, w)
+            ad = None if u is None else torch.bmm(hd, w)
+            h, d1, d2 = activation_derivs(self.activation, a, 1 if u is None else 2)
+            cache.append((d1, d2, ad))
+            hd = None if u is None else d1 * ad
+        w_out = self._layer_weight(last)  # [S, width, 1]
+        y = torch.baddbmm(self._layer_bias(last).unsqueeze(1), h, w_out)[..., 0]
+        gh = w_out.transpose(1, 2).expand(-1, x.shape[1], -1)  # dy/dh_last [S, B, width]
+        ghd = None  # its directional derivative (zero through the linear output layer)
+        for k in range(last - 1, -1, -1):
+            d1, d2, ad = cache[k]
+            wt = self._layer_weight(k).transpose(1, 2)
+            ga = gh * d1
+            if u is not None:
+                gad = gh * d2 * ad if ghd is None else ghd * d1 + gh * d2 * ad
+                ghd = torch.bmm(gad, wt)
+            gh = torch.bmm(ga, wt)
+        return y, gh, ghd
+
     def derivatives(self, x: torch.Tensor, rows: Sequence[int] | None = None):
         """Values, Jacobian and (if ``rows`` is given) Hessian rows w.r.t. the input.
 

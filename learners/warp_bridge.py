@@ -7,17 +7,27 @@ A torch module holding the stacked weights (anything with ``.spec: MLPSpec`` and
     qdd = warp_forward(model, q, qd, tau)            # Lagrangian  [S, B, n]
     qdot, pdot = warp_forward(model, q, p, tau)      # Hamiltonian
     tau = warp_inverse(model, q, qd, qdd)
+    tau_hat, qdd_hat = warp_inverse_forward(model, q, qd, qdd, tau)  # DeLaN's combined loss
     xs, vs = warp_rollout(model, x0, v0, tau_seq, dt, substeps=1, method="rk4")  # [S, B, T+1, n]
     loss = multi_step_loss(model, x0, v0, tau_seq, x_target, v_target, dt)
 
 The kind ("lagrangian" / "hamiltonian") is taken from ``model.kind`` if present, otherwise from
 the reference class, or passed explicitly. Bad shapes raise ``sim.errors.ShapeError``.
+
+Each thread keeps one ``StructuredModel`` per parameter storage (a torch training loop updates its
+weights in place, so every step finds the same one), with its workspaces, captured rollout graphs
+and gradient buffers: a training step allocates nothing in Warp. A forward pass that autograd will
+differentiate keeps its network pass in the model, and its backward reuses it unless another call
+of the same batch size ran in between (then it recomputes: the values are the same either way).
 """
 
 from __future__ import annotations
 
+import threading
+from collections import OrderedDict
 from collections.abc import Iterator
 from contextlib import contextmanager
+from dataclasses import dataclass, field
 from typing import Any
 
 import torch
@@ -29,7 +39,17 @@ from warp_kernels.rollout import rollout_vjp as _wp_rollout_vjp
 from warp_kernels.spec import MLPSpec, param_names
 from warp_kernels.structured import StructuredModel
 
-__all__ = ["model_kind", "multi_step_loss", "warp_forward", "warp_inverse", "warp_model", "warp_rollout"]
+__all__ = [
+    "model_kind",
+    "multi_step_loss",
+    "warp_forward",
+    "warp_inverse",
+    "warp_inverse_forward",
+    "warp_model",
+    "warp_rollout",
+]
+
+CACHE_SIZE = 8  # models kept per thread (least recently used dropped first)
 
 
 @contextmanager
@@ -61,12 +81,58 @@ def _wp(t: torch.Tensor) -> wp.array:
 def warp_model(
     spec: MLPSpec, kind: str, params: list[torch.Tensor], grads: list[torch.Tensor] | None = None
 ) -> StructuredModel:
-    """A ``StructuredModel`` viewing torch tensors (params in ``param_names(spec)`` order)."""
+    """A new ``StructuredModel`` viewing torch tensors (params in ``param_names(spec)`` order)."""
     names = param_names(spec)
     if len(params) != len(names):
         raise KernelShapeError(f"expected {len(names)} parameter tensors, got {len(params)}")
     wgrads = None if grads is None else {k: _wp(g) for k, g in zip(names, grads, strict=True)}
     return StructuredModel(spec, {k: _wp(p) for k, p in zip(names, params, strict=True)}, kind, wgrads)
+
+
+@dataclass
+class _Entry:
+    """A cached model on a parameter storage, the torch tensors its gradient arrays view, and which
+    call's network pass each batch size's workspace (slot 0) holds."""
+
+    model: StructuredModel
+    grads: list[torch.Tensor]
+    owner: dict[int, object] = field(default_factory=dict)
+
+    def take(self, n_states: int, token: object | None) -> None:
+        """Mark the workspace of B = n_states as holding ``token``'s pass (None: nobody's)."""
+        self.owner[n_states] = token
+
+    def release(self, n_states: int, token: object | None) -> bool:
+        """Whether the workspace of B = n_states still holds ``token``'s pass; it is nobody's after."""
+        mine = token is not None and self.owner.get(n_states) is token
+        self.owner[n_states] = None
+        return mine
+
+    def new_grads(self) -> None:
+        for g in self.grads:
+            g.zero_()
+
+    def grads_out(self) -> list[torch.Tensor]:
+        return [g.clone() for g in self.grads]  # autograd may keep what it is given as .grad
+
+
+_LOCAL = threading.local()
+
+
+def _entry(spec: MLPSpec, kind: str, params: tuple[torch.Tensor, ...]) -> _Entry:
+    """This thread's cached model for these parameter tensors (made on a miss)."""
+    cache: OrderedDict = getattr(_LOCAL, "cache", None) or OrderedDict()
+    _LOCAL.cache = cache
+    key = (spec, kind, tuple((p.data_ptr(), tuple(p.shape), tuple(p.stride()), p.dtype) for p in params))
+    entry = cache.get(key)
+    if entry is None:
+        grads = [torch.zeros(p.shape, dtype=p.dtype) for p in params]
+        entry = _Entry(warp_model(spec, kind, list(params), grads), grads)
+        cache[key] = entry
+        while len(cache) > CACHE_SIZE:
+            cache.popitem(last=False)
+    cache.move_to_end(key)
+    return entry
 
 
 def _params(model: Any) -> list[torch.Tensor]:
@@ -80,64 +146,99 @@ def _check_torch(name: str, t: torch.Tensor, params: list[torch.Tensor]) -> None
         raise KernelShapeError(f"{name} and the parameters must be CPU tensors")
 
 
-def _grad_buffers(params: tuple[torch.Tensor, ...]) -> list[torch.Tensor]:
-    return [torch.zeros_like(p, memory_format=torch.contiguous_format) for p in params]
+def _prepare(spec: MLPSpec, kind: str, named: dict[str, torch.Tensor], params: tuple) -> _Entry:
+    """Check the inputs (raising KernelShapeError) and return the cached model."""
+    for name, t in named.items():
+        _check_torch(name, t, list(params))
+    if not all(p.is_contiguous() for p in params):
+        raise KernelShapeError("the parameter tensors must be contiguous")
+    return _entry(spec, kind, params)
+
+
+def _keep(params: list[torch.Tensor], *inputs: torch.Tensor) -> bool:
+    """Whether autograd will run a backward for this call (then its network pass is kept)."""
+    return torch.is_grad_enabled() and any(t.requires_grad for t in (*params, *inputs))
 
 
 class _DerivFn(torch.autograd.Function):
     @staticmethod
-    def forward(
-        ctx: Any, spec: MLPSpec, kind: str, x: torch.Tensor, v: torch.Tensor, tau: torch.Tensor, *params
-    ):
+    def forward(ctx: Any, spec: MLPSpec, kind: str, keep: bool, x, v, tau, *params):
         x, v, tau = x.contiguous(), v.contiguous(), tau.contiguous()
         with _shape_errors():
-            for name, t in (("q", x), ("v", v), ("tau", tau)):
-                _check_torch(name, t, list(params))
-            m = warp_model(spec, kind, list(params))
+            e = _prepare(spec, kind, {"q": x, "v": v, "tau": tau}, params)
             dx, dv = torch.empty_like(x), torch.empty_like(x)
-            m.check_state("q", _wp(x))
-            m.deriv(_wp(x), _wp(v), _wp(tau), _wp(dx), _wp(dv))
-        ctx.spec, ctx.kind = spec, kind
-        ctx.save_for_backward(x, v, tau, dv, *params)
+            e.model.check_state("q", _wp(x))
+            ctx.token = object() if keep else None
+            e.take(x.shape[1], ctx.token)
+            e.model.deriv(_wp(x), _wp(v), _wp(tau), _wp(dx), _wp(dv), keep=keep)
+        ctx.entry = e
+        ctx.save_for_backward(x, v, tau, dv)
         return dx, dv
 
     @staticmethod
     def backward(ctx: Any, adj_dx: torch.Tensor | None, adj_dv: torch.Tensor | None):
-        x, v, tau, dv, *params = ctx.saved_tensors
-        grads = _grad_buffers(tuple(params))
-        m = warp_model(ctx.spec, ctx.kind, params, grads)
+        x, v, tau, dv = ctx.saved_tensors
+        e = ctx.entry
+        e.new_grads()
+        reuse = e.release(x.shape[1], ctx.token)
         ax, av, at = torch.zeros_like(x), torch.zeros_like(x), torch.zeros_like(x)
-        adx = None if adj_dx is None else _wp(adj_dx)
-        adv = None if adj_dv is None else _wp(adj_dv)
-        m.deriv_vjp(_wp(x), _wp(v), _wp(tau), _wp(dv), adx, adv, _wp(ax), _wp(av), _wp(at))
-        return None, None, ax, av, at, *grads
+        adx = None if adj_dx is None else _wp(adj_dx.contiguous())
+        adv = None if adj_dv is None else _wp(adj_dv.contiguous())
+        e.model.deriv_vjp(_wp(x), _wp(v), _wp(tau), _wp(dv), adx, adv, _wp(ax), _wp(av), _wp(at), reuse=reuse)
+        return None, None, None, ax, av, at, *e.grads_out()
 
 
 class _InverseFn(torch.autograd.Function):
     @staticmethod
-    def forward(
-        ctx: Any, spec: MLPSpec, kind: str, q: torch.Tensor, v: torch.Tensor, a: torch.Tensor, *params
-    ):
+    def forward(ctx: Any, spec: MLPSpec, kind: str, q, v, a, *params):
         q, v, a = q.contiguous(), v.contiguous(), a.contiguous()
         with _shape_errors():
-            for name, t in (("q", q), ("v", v), ("a", a)):
-                _check_torch(name, t, list(params))
-            m = warp_model(spec, kind, list(params))
+            e = _prepare(spec, kind, {"q": q, "v": v, "a": a}, params)
             tau = torch.empty_like(q)
-            m.check_state("q", _wp(q))
-            m.inverse(_wp(q), _wp(v), _wp(a), _wp(tau))
-        ctx.spec, ctx.kind = spec, kind
-        ctx.save_for_backward(q, v, a, *params)
+            e.model.check_state("q", _wp(q))
+            e.take(q.shape[1], None)
+            e.model.inverse(_wp(q), _wp(v), _wp(a), _wp(tau))
+        ctx.entry = e
+        ctx.save_for_backward(q, v, a)
         return tau
 
     @staticmethod
     def backward(ctx: Any, adj_tau: torch.Tensor):
-        q, v, a, *params = ctx.saved_tensors
-        grads = _grad_buffers(tuple(params))
-        m = warp_model(ctx.spec, ctx.kind, params, grads)
+        q, v, a = ctx.saved_tensors
+        e = ctx.entry
+        e.new_grads()
+        e.take(q.shape[1], None)
         aq, av, aa = torch.zeros_like(q), torch.zeros_like(q), torch.zeros_like(q)
-        m.inverse_vjp(_wp(q), _wp(v), _wp(a), _wp(adj_tau), _wp(aq), _wp(av), _wp(aa))
-        return None, None, aq, av, aa, *grads
+        e.model.inverse_vjp(_wp(q), _wp(v), _wp(a), _wp(adj_tau.contiguous()), _wp(aq), _wp(av), _wp(aa))
+        return None, None, aq, av, aa, *e.grads_out()
+
+
+class _InverseForwardFn(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx: Any, spec: MLPSpec, keep: bool, q, qd, qdd, tau, *params):
+        q, qd, qdd, tau = q.contiguous(), qd.contiguous(), qdd.contiguous(), tau.contiguous()
+        with _shape_errors():
+            e = _prepare(spec, "lagrangian", {"q": q, "qd": qd, "qdd": qdd, "tau": tau}, params)
+            tau_hat, qdd_hat = torch.empty_like(q), torch.empty_like(q)
+            e.model.check_state("q", _wp(q))
+            ctx.token = object() if keep else None
+            e.take(q.shape[1], ctx.token)
+            e.model.inverse_forward(_wp(q), _wp(qd), _wp(qdd), _wp(tau), _wp(tau_hat), _wp(qdd_hat))
+        ctx.entry = e
+        ctx.save_for_backward(q, qd, qdd, qdd_hat)
+        return tau_hat, qdd_hat
+
+    @staticmethod
+    def backward(ctx: Any, adj_tau_hat: torch.Tensor | None, adj_qdd_hat: torch.Tensor | None):
+        q, qd, qdd, qdd_hat = ctx.saved_tensors
+        e = ctx.entry
+        e.new_grads()
+        reuse = e.release(q.shape[1], ctx.token)
+        adj = [torch.zeros_like(q) if t is None else t.contiguous() for t in (adj_tau_hat, adj_qdd_hat)]
+        out = [torch.zeros_like(q) for _ in range(4)]  # q, qd, qdd, tau
+        ins = [_wp(t) for t in (q, qd, qdd, qdd_hat, *adj, *out)]
+        e.model.inverse_forward_vjp(*ins, reuse=reuse)
+        return None, None, *out, *e.grads_out()
 
 
 class _RolloutFn(torch.autograd.Function):
@@ -149,41 +250,45 @@ class _RolloutFn(torch.autograd.Function):
         dt: float,
         substeps: int,
         method: str,
-        x0: torch.Tensor,
-        v0: torch.Tensor,
-        tau: torch.Tensor,
+        keep: bool,
+        x0,
+        v0,
+        tau,
         *params,
     ):
         x0, v0, tau = x0.contiguous(), v0.contiguous(), tau.contiguous()
         with _shape_errors():
-            for name, t in (("x0", x0), ("v0", v0), ("tau", tau)):
-                _check_torch(name, t, list(params))
-            m = warp_model(spec, kind, list(params))
-            xs, vs = _wp_rollout(m, _wp(x0), _wp(v0), _wp(tau), dt, substeps, method)
+            e = _prepare(spec, kind, {"x0": x0, "v0": v0, "tau": tau}, params)
+            e.take(x0.shape[1], None)
+            xs, vs = _wp_rollout(e.model, _wp(x0), _wp(v0), _wp(tau), dt, substeps, method, tape=keep)
         xs_t, vs_t = wp.to_torch(xs), wp.to_torch(vs)
-        ctx.spec, ctx.kind, ctx.dt, ctx.substeps, ctx.method = spec, kind, dt, substeps, method
-        ctx.save_for_backward(tau, xs_t, vs_t, *params)
+        ctx.entry, ctx.traj = e, (xs, vs)  # the arrays the tape knows (rollout_vjp matches them)
+        ctx.dt, ctx.substeps, ctx.method = dt, substeps, method
+        ctx.save_for_backward(tau)
         return xs_t, vs_t
 
     @staticmethod
     def backward(ctx: Any, adj_xs: torch.Tensor | None, adj_vs: torch.Tensor | None):
-        tau, xs, vs, *params = ctx.saved_tensors
-        adj_xs = torch.zeros_like(xs) if adj_xs is None else adj_xs.contiguous()
-        adj_vs = torch.zeros_like(vs) if adj_vs is None else adj_vs.contiguous()
-        grads = _grad_buffers(tuple(params))
-        m = warp_model(ctx.spec, ctx.kind, params, grads)
+        (tau,) = ctx.saved_tensors
+        e, (xs, vs) = ctx.entry, ctx.traj
+        shape = tuple(xs.shape)
+        adj_xs = torch.zeros(shape, dtype=tau.dtype) if adj_xs is None else adj_xs.contiguous()
+        adj_vs = torch.zeros(shape, dtype=tau.dtype) if adj_vs is None else adj_vs.contiguous()
+        e.new_grads()
+        e.take(shape[1], None)
         a0, b0, at = _wp_rollout_vjp(
-            m, _wp(tau), ctx.dt, _wp(xs), _wp(vs), _wp(adj_xs), _wp(adj_vs), ctx.substeps, ctx.method
+            e.model, _wp(tau), ctx.dt, xs, vs, _wp(adj_xs), _wp(adj_vs), ctx.substeps, ctx.method
         )
-        return None, None, None, None, None, wp.to_torch(a0), wp.to_torch(b0), wp.to_torch(at), *grads
+        grads = e.grads_out()
+        return None, None, None, None, None, None, wp.to_torch(a0), wp.to_torch(b0), wp.to_torch(at), *grads
 
 
 def warp_forward(
     model: Any, x: torch.Tensor, v: torch.Tensor, tau: torch.Tensor, kind: str | None = None
 ) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
     """Lagrangian: qdd [S, B, n]; Hamiltonian: (qdot, pdot). Differentiable w.r.t. all inputs/weights."""
-    k = model_kind(model, kind)
-    dx, dv = _DerivFn.apply(model.spec, k, x, v, tau, *_params(model))
+    k, params = model_kind(model, kind), _params(model)
+    dx, dv = _DerivFn.apply(model.spec, k, _keep(params, x, v, tau), x, v, tau, *params)
     return dv if k == "lagrangian" else (dx, dv)
 
 
@@ -192,6 +297,19 @@ def warp_inverse(
 ) -> torch.Tensor:
     """Inverse model tau [S, B, n] from (q, qd, qdd) or, Hamiltonian, (q, p, pdot)."""
     return _InverseFn.apply(model.spec, model_kind(model, kind), q, v, a, *_params(model))
+
+
+def warp_inverse_forward(
+    model: Any, q: torch.Tensor, qd: torch.Tensor, qdd: torch.Tensor, tau: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The structured Lagrangian's (tau_hat = f^-1(q, qd, qdd), qdd_hat = f(q, qd, tau)), each
+    [S, B, n], from one network pass (and one network adjoint in the backward)."""
+    if model_kind(model) != "lagrangian":
+        raise ValueError("warp_inverse_forward needs a structured Lagrangian model")
+    params = _params(model)
+    keep = _keep(params, q, qd, qdd, tau)
+    with _shape_errors():
+        return _InverseForwardFn.apply(model.spec, keep, q, qd, qdd, tau, *params)
 
 
 def warp_rollout(
@@ -205,8 +323,10 @@ def warp_rollout(
     kind: str | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Trajectory (x, v), each [S, B, T+1, n], for ZOH torque tau [S, B, T, n] (see warp_kernels.rollout)."""
-    k = model_kind(model, kind)
-    return _RolloutFn.apply(model.spec, k, float(dt), int(substeps), method, x0, v0, tau, *_params(model))
+    k, params = model_kind(model, kind), _params(model)
+    keep = _keep(params, x0, v0, tau)
+    args = (model.spec, k, float(dt), int(substeps), method, keep, x0, v0, tau, *params)
+    return _RolloutFn.apply(*args)
 
 
 def multi_step_loss(

@@ -134,7 +134,7 @@ def test_sysid_recovers_known_parameters_on_synthetic_data(consistent):
 
 
 def test_warp_bridge_agrees_with_reference():
-    ref = _model("delan-structured")
+    ref = _model("delan-structured", use_warp=False)
     fast = _model("delan-structured", use_warp=True)
     fast.load_state_dict(ref.state_dict())
     q, qd, qdd = _states(B=4)
@@ -144,3 +144,37 @@ def test_warp_bridge_agrees_with_reference():
     np.testing.assert_allclose(
         fast.forward_t(q, qd, qdd)[0].detach(), ref.forward_t(q, qd, qdd)[0].detach(), atol=1e-10
     )
+
+
+@pytest.mark.parametrize("activation", ["tanh", "softplus", "sigmoid"])
+@pytest.mark.parametrize("depth", [1, 3])
+def test_mlp_gradient_and_hessian_vector_product_equal_autograd(activation: str, depth: int):
+    """StackedMLP.gradient_hvp (hand-written reverse pass and its tangent) against torch's double
+    backward, with input / output scales set."""
+    from learners.nets import StackedMLP, seed_generators
+
+    net = StackedMLP(5, 1, 12, depth, activation, seed_generators([3, 4]), torch.float64)
+    net.set_scales(in_scale=torch.linspace(0.5, 2.0, 5), out_scale=torch.tensor([1.7]))
+    gen = torch.Generator().manual_seed(1)
+    x = torch.randn(2, 6, 5, generator=gen, dtype=torch.float64).requires_grad_(True)
+    u = torch.randn(2, 6, 5, generator=gen, dtype=torch.float64)
+    y, g, hu = net.gradient_hvp(x, u)
+    (g_ref,) = torch.autograd.grad(net(x).sum(), x, create_graph=True)
+    (hu_ref,) = torch.autograd.grad((g_ref * u).sum(), x)
+    np.testing.assert_allclose(y.detach(), net(x)[..., 0].detach(), rtol=1e-13, atol=1e-13)
+    np.testing.assert_allclose(g.detach(), g_ref.detach(), rtol=1e-12, atol=1e-13)
+    np.testing.assert_allclose(hu.detach(), hu_ref, rtol=1e-12, atol=1e-13)
+    assert net.gradient_hvp(x)[2] is None
+    np.testing.assert_allclose(net.gradient_hvp(x)[1].detach(), g_ref.detach(), rtol=1e-12, atol=1e-13)
+
+
+def test_blackbox_lagrangian_residual_equals_its_full_hessian_form():
+    """inverse_t (one Hessian-vector product) equals L_vv qdd + L_vq qd - L_q from the full Hessian."""
+    model = build_model(
+        "delan-blackbox", 3, [0, 1], width=16, depth=3, continuous=[True, False, True], dtype=torch.float64
+    )
+    gen = torch.Generator().manual_seed(2)
+    q, qd, qdd = (torch.randn(2, 7, 3, generator=gen, dtype=torch.float64) for _ in range(3))
+    _, L_q, _, L_vv, L_vq = model._derivs(q, qd, True)
+    want = (L_vv @ qdd.unsqueeze(-1) + L_vq @ qd.unsqueeze(-1)).squeeze(-1) - L_q
+    np.testing.assert_allclose(model.inverse_t(q, qd, qdd).detach(), want.detach(), atol=1e-13)

@@ -7,7 +7,13 @@ import torch
 
 from learners.reference import MLPSpec, StructuredHamiltonianRef, StructuredLagrangianRef
 from learners.reference import rollout as ref_rollout
-from learners.warp_bridge import multi_step_loss, warp_forward, warp_inverse, warp_rollout
+from learners.warp_bridge import (
+    multi_step_loss,
+    warp_forward,
+    warp_inverse,
+    warp_inverse_forward,
+    warp_rollout,
+)
 from sim.errors import ShapeError
 
 TOL = {torch.float64: 1e-9, torch.float32: 2e-4}  # relative to 1 + max |reference|
@@ -66,6 +72,55 @@ def test_inverse_values_and_grads_equal_reference(kind: str) -> None:
     g_w = _grads(model, (tau_w**2).sum(), [q, v, a])
     g_r = _grads(model, (tau_r**2).sum(), [q, v, a])
     _assert_close(g_w, g_r, dtype)
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+@pytest.mark.parametrize("n", [2, 3])
+def test_inverse_forward_values_and_grads_equal_reference(n: int, dtype: torch.dtype) -> None:
+    """The combined loss's pair from one network pass equals the reference's inverse and forward."""
+    model = _model("lagrangian", dtype, n=n)
+    q, qd, qdd, tau = (t.requires_grad_(True) for t in _inputs(dtype, 2, 21, n, count=4, seed=6))
+    tau_w, qdd_w = warp_inverse_forward(model, q, qd, qdd, tau)
+    tau_r, qdd_r = model.inverse(q, qd, qdd), model.forward(q, qd, tau)
+    _assert_close([tau_w, qdd_w], [tau_r.detach(), qdd_r.detach()], dtype)
+    w1, w2 = torch.randn_like(tau_r), torch.randn_like(qdd_r)
+    g_w = _grads(model, (tau_w * w1).sum() + (qdd_w * w2).sum(), [q, qd, qdd, tau])
+    g_r = _grads(model, (tau_r * w1).sum() + (qdd_r * w2).sum(), [q, qd, qdd, tau])
+    _assert_close(g_w, g_r, dtype)
+
+
+@pytest.mark.parametrize("kind", ["lagrangian", "hamiltonian"])
+def test_interleaved_calls_keep_each_backward_right(kind: str) -> None:
+    """Two differentiated calls of the same batch size before either backward: the second's network
+    pass overwrites the first's in the cached model, so the first backward must recompute it."""
+    dtype = torch.float64
+    model = _model(kind, dtype)
+    x1, v1, u1, a1 = _inputs(dtype, 2, 5, 2, count=4, seed=7)
+    x2, v2, u2, a2 = _inputs(dtype, 2, 5, 2, count=4, seed=8)
+
+    def pair(call):
+        first, second = call(x1, v1, u1, a1), call(x2, v2, u2, a2)
+        model.zero_grad()
+        (second[-1] ** 2).sum().backward()
+        g2 = [p.grad.clone() for p in model.params.values()]
+        model.zero_grad()
+        (first[-1] ** 2).sum().backward()
+        return [p.grad.clone() for p in model.params.values()], g2
+
+    def ref(x, v, u, a):
+        return (
+            model.inverse(x, v, a),
+            model.forward(x, v, u)[-1] if kind == "hamiltonian" else model.forward(x, v, u),
+        )
+
+    def fast(x, v, u, a):
+        if kind == "lagrangian":
+            return warp_inverse_forward(model, x, v, a, u)
+        return (warp_forward(model, x, v, u)[-1],)
+
+    want, got = pair(ref if kind == "lagrangian" else lambda *a: (ref(*a)[-1],)), pair(fast)
+    for g, w in zip(got, want, strict=True):
+        _assert_close(g, w, dtype)
 
 
 @pytest.mark.parametrize("dtype", [torch.float64, torch.float32])

@@ -364,7 +364,8 @@ def dense_blk_bwd_weights_kernel(
     """adj_W += sum_b adj_z h^T + adj_jz jh^T, adj_b += sum_b adj_z, for a 4 x 4 tile of W (each
     loaded lane vector feeds four FMAs) over one chunk of chunk_blocks lane blocks (the chunk's
     activations stay in cache for all tiles); thread per (s, chunk, output group, input group),
-    partial sums added atomically. Padding lanes carry zero adjoints, so they add nothing."""
+    partial sums added atomically; the input group past the last (ig = ceil(n_in / 4)) sums the
+    bias. Padding lanes carry zero adjoints, so they add nothing."""
     s, chunk, og, ig = wp.tid()
     rows = adj_w_out.shape[1]
     n_in = adj_w_out.shape[2]
@@ -380,6 +381,26 @@ def dense_blk_bwd_weights_kernel(
     i3 = wp.min(i0 + 3, n_in - 1)
     one = ones_blk_in[0]
     zero = one * adj_w_out.dtype(0.0)
+    blk0 = chunk * chunk_blocks
+    blk1 = wp.min(blk0 + chunk_blocks, nblk)
+    if i0 >= n_in:  # the bias group: its own threads (a bias loop after the FMA loop ran ~8x slower)
+        b0 = zero
+        b1 = zero
+        b2 = zero
+        b3 = zero
+        for blk in range(blk0, blk1):
+            b0 = b0 + adj_z_blk_in[s, blk, o0]
+            b1 = b1 + adj_z_blk_in[s, blk, o1]
+            b2 = b2 + adj_z_blk_in[s, blk, o2]
+            b3 = b3 + adj_z_blk_in[s, blk, o3]
+        wp.atomic_add(adj_b_out, s, o0, wp.dot(b0, one))
+        if o0 + 1 < rows:
+            wp.atomic_add(adj_b_out, s, o0 + 1, wp.dot(b1, one))
+        if o0 + 2 < rows:
+            wp.atomic_add(adj_b_out, s, o0 + 2, wp.dot(b2, one))
+        if o0 + 3 < rows:
+            wp.atomic_add(adj_b_out, s, o0 + 3, wp.dot(b3, one))
+        return
     c00 = wp.cw_mul(zero, one)
     c01 = wp.cw_mul(zero, one)
     c02 = wp.cw_mul(zero, one)
@@ -396,12 +417,6 @@ def dense_blk_bwd_weights_kernel(
     c31 = wp.cw_mul(zero, one)
     c32 = wp.cw_mul(zero, one)
     c33 = wp.cw_mul(zero, one)
-    b0 = wp.cw_mul(zero, one)
-    b1 = wp.cw_mul(zero, one)
-    b2 = wp.cw_mul(zero, one)
-    b3 = wp.cw_mul(zero, one)
-    blk0 = chunk * chunk_blocks
-    blk1 = wp.min(blk0 + chunk_blocks, nblk)
     for blk in range(blk0, blk1):  # values: adj_z h^T
         a0 = adj_z_blk_in[s, blk, o0]
         a1 = adj_z_blk_in[s, blk, o1]
@@ -457,19 +472,6 @@ def dense_blk_bwd_weights_kernel(
     _store_weight_adjoints(s, o0 + 1, i0, one, c10, c11, c12, c13, adj_w_out)
     _store_weight_adjoints(s, o0 + 2, i0, one, c20, c21, c22, c23, adj_w_out)
     _store_weight_adjoints(s, o0 + 3, i0, one, c30, c31, c32, c33, adj_w_out)
-    if ig == 0:  # bias: its own loop (kept out of the FMA loop, where it spilled)
-        for blk in range(blk0, blk1):
-            b0 = b0 + adj_z_blk_in[s, blk, o0]
-            b1 = b1 + adj_z_blk_in[s, blk, o1]
-            b2 = b2 + adj_z_blk_in[s, blk, o2]
-            b3 = b3 + adj_z_blk_in[s, blk, o3]
-        wp.atomic_add(adj_b_out, s, o0, wp.dot(b0, one))
-        if o0 + 1 < rows:
-            wp.atomic_add(adj_b_out, s, o0 + 1, wp.dot(b1, one))
-        if o0 + 2 < rows:
-            wp.atomic_add(adj_b_out, s, o0 + 2, wp.dot(b2, one))
-        if o0 + 3 < rows:
-            wp.atomic_add(adj_b_out, s, o0 + 3, wp.dot(b3, one))
 
 
 @wp.func

@@ -433,7 +433,7 @@ class StructuredModel:
                 else:
                     c, g = NK.WGRAD_CHUNK, NK.ROWS_PER_THREAD
                     args = [h, jh, self._ones, adj_z, adj_jz, c, *grads]
-                    dim = (s, -(-nb // c), -(-rows // g), -(-n_in // g))
+                    dim = (s, -(-nb // c), -(-rows // g), -(-n_in // g) + 1)  # + the bias group
                     self._launch("dense_blk_bwd_weights_kernel", dim, args)
                 if k > 0:  # through the previous layer's activation: its adj_z, adj_jz (overwritten)
                     args = [w, buf.z[k - 1], buf.jz[k - 1], self._act, adj_z, adj_jz]
@@ -555,6 +555,59 @@ class StructuredModel:
             self._launch("ham_forward_kernel", (s, b), args)
             self._launch("axpy_kernel", K.elementwise_dim(s, b), [a, pfree, -1.0, tau_out])
         return tau_out
+
+    def inverse_forward(
+        self, q: wp.array, qd: wp.array, qdd: wp.array, tau: wp.array, tau_out: wp.array, qdd_out: wp.array
+    ) -> None:
+        """DeLaN's combined loss pair from one network pass (workspace slot 0, kept for
+        ``inverse_forward_vjp(reuse=True)``): tau_out = f^-1(q, qd, qdd) and qdd_out = f(q, qd, tau),
+        all [S, B, n]."""
+        if self.kind != "lagrangian":
+            raise KernelShapeError("inverse_forward is the Lagrangian model's (use deriv / inverse)")
+        b = self.check_state("q", q)
+        for name, arr in (("qd", qd), ("qdd", qdd), ("tau", tau), ("tau_out", tau_out), ("qdd_out", qdd_out)):
+            self.check_state(name, arr, b)
+        ws, s = self.eval_network(q), self.n_seeds
+        lz, ljz, _, vjz, v_row = self._heads(ws)
+        args = [lz, ljz, vjz, v_row, self._hyper, qd, qdd, ws.ld, ws.vec, *self._tmp(ws), tau_out]
+        self._launch("lag_decomposition_kernel", (s, b), args)
+        args = [lz, ljz, vjz, v_row, self._hyper, qd, tau, ws.ld, ws.ch, ws.vec, qdd_out]
+        self._launch("lag_forward_kernel", (s, b), args)
+
+    def inverse_forward_vjp(
+        self,
+        q: wp.array,
+        qd: wp.array,
+        qdd: wp.array,
+        qdd_hat: wp.array,
+        adj_tau_hat: wp.array,
+        adj_qdd_hat: wp.array,
+        adj_q: wp.array,
+        adj_qd: wp.array,
+        adj_qdd: wp.array,
+        adj_tau: wp.array,
+        reuse: bool = False,
+    ) -> None:
+        """Accumulate the VJP of ``inverse_forward`` (qdd_hat its forward output) for the adjoints
+        of (tau_hat, qdd_hat) into adj_q, adj_qd, adj_qdd, adj_tau [S, B, n] and the grads; one
+        network adjoint for both. reuse=True takes the network pass the last ``inverse_forward``
+        at this q left in workspace slot 0 (the caller guarantees it)."""
+        b = self.check_state("q", q)
+        for name, arr in (("qd", qd), ("qdd", qdd), ("qdd_hat", qdd_hat), ("adj_tau_hat", adj_tau_hat)):
+            self.check_state(name, arr, b)
+        for name, arr in (("adj_qdd_hat", adj_qdd_hat), ("adj_q", adj_q), ("adj_qd", adj_qd)):
+            self.check_state(name, arr, b)
+        self.check_state("adj_qdd", adj_qdd, b)
+        self.check_state("adj_tau", adj_tau, b)
+        ws, s = (self.workspace(b) if reuse else self.eval_network(q)), self.n_seeds
+        self._zero_adjoints(ws)
+        lz, ljz, _, _, v_row = self._heads(ws)
+        adj_heads = self._adj_heads(ws)
+        args = [lz, ljz, v_row, self._hyper, qd, qdd, adj_tau_hat, ws.ld, ws.vec, *adj_heads, adj_qd, adj_qdd]
+        self._launch("lag_inverse_bwd_kernel", (s, b), args)
+        args = [lz, ljz, v_row, self._hyper, qd, qdd_hat, adj_qdd_hat, ws.ld, ws.ch, ws.vec, *adj_heads]
+        self._launch("lag_forward_bwd_kernel", (s, b), [*args, adj_qd, adj_tau])
+        self._network_vjp(q, ws, adj_q)
 
     def deriv(
         self,
