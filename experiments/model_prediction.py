@@ -107,20 +107,19 @@ def full_preset(seeds: int = 10) -> Preset:
     on 2 cores; on 5k samples the structured models reach the training set's own accuracy on the
     held-out set, so the subset loses nothing measurable). The structured DeLaN needs ~6000 iterations
     there (held-out tau nMSE 3e-6 after 1500, 1e-6 after 3000, 1e-7 after 6000; one seed). The
-    black-box Lagrangian's Hessian makes its iterations ~6x dearer, hence its smaller budgets.
+    black-box Lagrangian trains on the structured models' budgets: its Euler-Lagrange residual is
+    one Hessian-vector product, cheaper per iteration than the structured DeLaN.
     """
     return Preset(
         "full",
         seeds,
         epochs={
-            "character": _per_model(300, delan_blackbox=150),
-            "uniform": _per_model(4, delan_blackbox=2, hnn_blackbox=10, ffnn=40),
+            "character": _per_model(300),
+            "uniform": _per_model(4, hnn_blackbox=10, ffnn=40),
         },
         refine={
-            "character": _per_model(
-                3000, hnn_structured=6000, delan_blackbox=500, hnn_blackbox=1500, ffnn=2000
-            ),
-            "uniform": _per_model(6000, delan_blackbox=300, hnn_blackbox=1500, ffnn=2000),
+            "character": _per_model(3000, hnn_structured=6000, hnn_blackbox=1500, ffnn=2000),
+            "uniform": _per_model(6000, hnn_blackbox=1500, ffnn=2000),
         },
         refine_samples={"uniform": 5000},
         lr=3e-3,
@@ -136,12 +135,12 @@ def quick_preset(seeds: int = 10) -> Preset:
         "quick",
         seeds,
         epochs={
-            "character": _per_model(40, delan_blackbox=15, ffnn=150),
-            "uniform": _per_model(15, delan_blackbox=2, hnn_blackbox=10, ffnn=40),
+            "character": _per_model(40, ffnn=150),
+            "uniform": _per_model(15, hnn_blackbox=10, ffnn=40),
         },
         refine={
-            "character": _per_model(100, delan_blackbox=20, hnn_blackbox=60),
-            "uniform": _per_model(30, delan_blackbox=0, hnn_blackbox=10),
+            "character": _per_model(100, hnn_blackbox=60),
+            "uniform": _per_model(30, hnn_blackbox=10),
         },
         lr=1e-2,
         lr_schedule="cosine",
