@@ -93,6 +93,8 @@ class Preset:
     # per-model loss; the black-box Lagrangian trains on the Euler-Lagrange residual alone because the
     # forward term explodes wherever its Hessian is nearly singular early in training (paper Sec. 4.4)
     losses: dict = field(default_factory=lambda: {"delan-blackbox": "inverse"})
+    # held-out tau nMSE at this many log-spaced steps of each phase (the budget curves; 0: none)
+    budget_points: int = 12
 
 
 def _per_model(value: int, **overrides: int) -> dict:
@@ -283,11 +285,20 @@ def train_config(preset: Preset, ds: str, name: str, progress: bool = True):
     )
 
 
+def _monitor(preset: Preset, data: dict) -> dict:
+    """Trainer arguments recording the held-out (test) tau nMSE against the training budget."""
+    from learners.metrics import stacked_tau_nmse
+
+    test = data["test"]
+    return {"monitor": lambda model: stacked_tau_nmse(model, test), "monitor_points": preset.budget_points}
+
+
 def _estimated_cost(preset: Preset, ds: str, name: str, n: int) -> float:
     """Relative training cost (for longest-first scheduling) of ``n`` training samples: samples seen,
     Adam and L-BFGS."""
     n_ref = preset.refine_samples.get(ds, 0) or n
-    per_sample = {"delan-blackbox": 6.0, "hnn-blackbox": 2.0, "ffnn": 0.5, "sysid": 0.0}.get(name, 1.0)
+    # per-epoch cost relative to the structured DeLaN (benchmarks.training on the Intel Xeon @ 2.00GHz)
+    per_sample = {"delan-blackbox": 0.45, "hnn-blackbox": 0.3, "ffnn": 0.2, "sysid": 0.0}.get(name, 1.0)
     work = preset.epochs[ds].get(name, 100) * n + 1.1 * preset.refine.get(ds, {}).get(name, 0) * n_ref
     return per_sample * work
 
@@ -318,7 +329,8 @@ def _train_job(preset: Preset, ds: str, name: str, ckpt: str) -> float:
     t0 = time.time()
     system = sim.load_system("pendulum2", damping=False)
     data = load_data(system, preset)[ds]
-    trainer = Trainer(train_config(preset, ds, name, progress=False), data["train"], checkpoint_path=ckpt)
+    cfg = train_config(preset, ds, name, progress=False)
+    trainer = Trainer(cfg, data["train"], checkpoint_path=ckpt, **_monitor(preset, data))
     if Path(ckpt).is_file():
         trainer.resume()
     trainer.run()
@@ -401,7 +413,7 @@ def run(
                 steps.start(f"train {ds}/{name}")
             cfg = train_config(preset, ds, name, progress)
             ckpt = out / "checkpoints" / f"{ds}_{name}.ckpt"
-            trainer = Trainer(cfg, d["train"], checkpoint_path=ckpt)
+            trainer = Trainer(cfg, d["train"], checkpoint_path=ckpt, **_monitor(preset, d))
             resumed = resume and ckpt.is_file()
             if resumed:
                 trainer.resume()  # continues (or skips) training; refuses another data set or config
@@ -422,6 +434,7 @@ def run(
                 "resumed_from_checkpoint": bool(resumed) and (ds, name) not in worker_times,
                 "trained_in_worker": (ds, name) in worker_times,
                 "final_train_loss": float(np.mean(hist["train_loss"][-1])) if hist["train_loss"] else None,
+                "budget_curve": hist.get("budget_curve"),
             }
             steps.finish(f"evaluate {ds}/{name}")
             m = metrics[ds][name]
@@ -437,6 +450,6 @@ def run(
     from experiments.model_prediction_report import write_figures, write_report
 
     write_report(out / "report.md", metrics, preset, timings, wall)
-    write_figures(out, data, raw)
+    write_figures(out, data, raw, timings)
     log(f"done in {wall:.0f} s -> {out}")
     return metrics

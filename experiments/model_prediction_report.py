@@ -118,11 +118,93 @@ def write_report(path: Path, metrics: dict, preset, timings: dict, wall: float) 
                     f"({'yes' if tau <= 3 * p_tau else 'NO'}), VPT {vpt:.2f} vs {p_vpt:.2f} s "
                     f"({'yes' if vpt >= p_vpt / 3 else 'NO'})"
                 )
+    lines += budget_section(timings)
     figs = (["fig_inverse_character.png"] if "character" in metrics else []) + [
         f"fig_rollout_{ds}.png" for ds in metrics
     ]
+    figs += [f"fig_budget_{ds}.png" for ds in metrics if _curves(timings, ds)]
     lines += ["", "Figures: " + ", ".join(f"`{f}`" for f in figs) + ".", ""]
     write_text_atomic(path, "\n".join(lines))
+
+
+def _curves(timings: dict, ds: str) -> dict:
+    """{model: budget curve} of the models of data set ``ds`` that recorded one."""
+    return {m: t["budget_curve"] for m, t in timings.get(ds, {}).items() if t.get("budget_curve")}
+
+
+def _median_curve(points: list) -> tuple[np.ndarray, np.ndarray]:
+    """(steps, median over seeds of the metric) of one phase's [[step, per-seed], ...]."""
+    if not points:
+        return np.zeros(0), np.zeros(0)
+    return np.array([p[0] for p in points], dtype=float), np.array([np.nanmedian(p[1]) for p in points])
+
+
+def budget_section(timings: dict) -> list[str]:
+    """The report's plateau evidence: per model, the held-out τ nMSE (median over seeds) at the end
+    of Adam and of L-BFGS, and how much it still fell over the last half of each phase's log budget
+    (:func:`learners.metrics.plateau`)."""
+    from learners.metrics import plateau
+
+    lines = []
+    for ds in timings:
+        curves = _curves(timings, ds)
+        if not curves:
+            continue
+        lines += [
+            "",
+            f"## Training budget ({ds}): held-out τ nMSE against Adam epochs and L-BFGS iterations",
+            "",
+            "Median over seeds. 'tail' = the value at the phase's end over its value at the start of the "
+            "last half of its log budget; above 0.5 the curve has flattened (figure `fig_budget_"
+            + ds
+            + ".png`).",
+            "",
+            "| model | after Adam | Adam tail | after L-BFGS | L-BFGS tail | verdict |",
+            "|---|---|---|---|---|---|",
+        ]
+        for name, curve in curves.items():
+            cells, last_flat = [LABELS.get(name, name)], None
+            for phase in ("adam", "lbfgs"):
+                st, va = _median_curve(curve.get(phase, []))
+                if len(va) == 0:
+                    cells += ["–", "–"]
+                    continue
+                p = plateau(st, va)
+                cells += [f"{va[-1]:.1e}", f"{p['ratio']:.2f}" if np.isfinite(p["ratio"]) else "–"]
+                last_flat = p["flat"]
+            verdict = (
+                "flat"
+                if last_flat
+                else ("still falling: a larger budget helps" if last_flat is False else "–")
+            )
+            lines.append("| " + " | ".join([*cells, verdict]) + " |")
+    return lines
+
+
+def budget_figure(ds: str, curves: dict) -> Figure:
+    """Held-out τ nMSE (median over seeds, band: min..max) against Adam epochs (left) and L-BFGS
+    iterations (right), log-log, one line per model."""
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(FIGURE_WIDTH / 2, 3.6))
+    axes = fig.subplots(1, 2, sharey=True)
+    for ax, phase, label in zip(axes, ("adam", "lbfgs"), ("Adam epochs", "L-BFGS iterations"), strict=True):
+        for name, curve in curves.items():
+            pts = curve.get(phase, [])
+            if not pts:
+                continue
+            st, med = _median_curve(pts)
+            vals = np.array([p[1] for p in pts], dtype=float)
+            ax.plot(st, med, color=COLORS.get(name), marker=".", lw=1, label=name)
+            ax.fill_between(st, np.nanmin(vals, 1), np.nanmax(vals, 1), color=COLORS.get(name), alpha=0.15)
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.set_xlabel(label)
+        ax.grid(True, which="both", alpha=0.3)
+    axes[0].set_ylabel(f"held-out τ nMSE ({ds})")
+    axes[0].legend(fontsize=7)
+    fig.tight_layout()
+    return fig
 
 
 COLORS = {
@@ -209,9 +291,15 @@ def rollout_figure(ds: str, d: dict, raw: dict) -> Figure:
     return fig
 
 
-def write_figures(out: Path, data: dict, raw: dict) -> None:
-    """``fig_inverse_character.png`` (:func:`inverse_figure`, when the character set ran) and
-    ``fig_rollout_<data set>.png`` (:func:`rollout_figure`) per data set."""
+def write_figures(out: Path, data: dict, raw: dict, timings: dict | None = None) -> None:
+    """``fig_inverse_character.png`` (:func:`inverse_figure`, when the character set ran),
+    ``fig_rollout_<data set>.png`` (:func:`rollout_figure`) and, where the models recorded budget
+    curves, ``fig_budget_<data set>.png`` (:func:`budget_figure`) per data set."""
+    for ds in timings or {}:
+        if _curves(timings, ds):
+            save_figure_atomic(
+                budget_figure(ds, _curves(timings, ds)), out / f"fig_budget_{ds}.png", ROLLOUT_DPI
+            )
     if "character" in raw:
         fig = inverse_figure(data["character"]["test"], raw["character"])
         save_figure_atomic(fig, out / "fig_inverse_character.png", INVERSE_DPI)

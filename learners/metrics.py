@@ -25,6 +25,7 @@ numpy arrays ``[B, n]`` (or trajectories ``[B, T, n]``); per-seed results are ``
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import numpy as np
 import torch
@@ -75,6 +76,43 @@ def tau_nmse(model, arrays: dict[str, np.ndarray], rel_floor: float = 0.0) -> fl
     q, qd, qdd, tau = (np.asarray(arrays[k], dtype=np.float64) for k in ("q", "qd", "qdd", "tau"))
     pred = np.asarray(model.inverse(q, qd, qdd), dtype=np.float64)
     return float(nmse(pred[None], tau, rel_floor=rel_floor)[0])
+
+
+def stacked_tau_nmse(model: StackedModel, arrays: dict[str, np.ndarray], chunk: int = 4096) -> np.ndarray:
+    """Per-seed torque nMSE ``[S]`` of a stacked model's inverse model on ``arrays`` ``{q, qd, qdd,
+    tau}`` ``[B, n]`` (samples with a non-finite prediction left out, as in :func:`inverse_metrics`)."""
+    q, qd, qdd, tau = (np.asarray(arrays[k], dtype=np.float64) for k in ("q", "qd", "qdd", "tau"))
+    preds = []
+    for s in range(0, len(q), chunk):
+        with torch.no_grad():
+            preds.append(_np(model.inverse_t(*(_t(model, x[s : s + chunk]) for x in (q, qd, qdd)))))
+    pred = np.concatenate(preds, axis=1)
+    ok = np.isfinite(pred).all(-1)
+    return nmse(np.nan_to_num(pred), tau, ok)
+
+
+def budget_points(budget: int, points: int) -> list[int]:
+    """``points`` steps in 1 .. budget, spaced geometrically (learning curves flatten in log time),
+    always ending at ``budget``; [] for no budget or no points."""
+    if budget < 1 or points < 1:
+        return []
+    return sorted({int(round(x)) for x in np.geomspace(1, budget, points)} | {budget})
+
+
+def plateau(steps: Sequence[float], values: Sequence[float], tail: float = 0.5) -> dict:
+    """How much a learning curve still falls over the last ``tail`` of its (log) budget.
+
+    steps, values: a curve's budget points and its metric (e.g. held-out nMSE, > 0). Returns
+    ``{"ratio": value at the end / value at the start of the tail, "flat": ratio > 0.5}``: a curve
+    that lost less than half its value over the last half of a log-spaced budget (its last doubling or
+    more) has flattened; one still falling faster wants a larger budget. Non-finite or too few points:
+    ratio NaN, flat False."""
+    st, va = np.asarray(steps, dtype=np.float64), np.asarray(values, dtype=np.float64)
+    if len(st) < 2 or not np.isfinite(va).all() or (va <= 0).any() or st[-1] <= 0:
+        return {"ratio": float("nan"), "flat": False}
+    start = st[-1] ** (1.0 - tail) * max(st[0], 1.0) ** tail  # the tail's start in log budget
+    ratio = float(va[-1] / np.interp(np.log(start), np.log(np.maximum(st, 1.0)), va))
+    return {"ratio": ratio, "flat": bool(ratio > 0.5)}
 
 
 def _np(x: torch.Tensor) -> np.ndarray:

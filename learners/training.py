@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import math
 import tomllib
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 
@@ -38,7 +39,7 @@ from learners.errors import (
 )
 from learners.lbfgs import StackedLBFGS
 from learners.losses import LOSSES, compute_loss, inverse_weights
-from learners.metrics import floored_variance
+from learners.metrics import budget_points, floored_variance
 from learners.models.base import StackedModel
 from learners.registry import MODEL_NAMES, build_model
 from sim.errors import DatasetError
@@ -299,7 +300,10 @@ class Trainer:
     """Trains a stacked model on ``train`` arrays (dict of ``[N, n]`` numpy arrays).
 
     ``run()`` returns the history dict: ``train_loss`` (per epoch, list of per-seed values),
-    ``val_loss`` (list of ``(epoch, per-seed)``), ``epochs_done``.
+    ``val_loss`` (list of ``(epoch, per-seed)``), ``epochs_done``. With a ``monitor`` (the model ->
+    a per-seed metric ``[S]``, e.g. held-out torque nMSE) and ``monitor_points`` > 0 it also records
+    ``budget_curve``: ``{"adam": [[epoch, per-seed], ...], "lbfgs": [[iteration, per-seed], ...]}``
+    at ``monitor_points`` geometrically spaced steps of each phase (:func:`learners.metrics.budget_points`).
     """
 
     def __init__(
@@ -309,8 +313,11 @@ class Trainer:
         val: dict[str, np.ndarray] | None = None,
         checkpoint_path: str | Path | None = None,
         model: StackedModel | None = None,
+        monitor: Callable[[StackedModel], np.ndarray] | None = None,
+        monitor_points: int = 0,
     ):
         self.cfg = cfg
+        self.monitor, self.monitor_points = monitor, int(monitor_points) if monitor is not None else 0
         self.traj_id = None if "traj_id" not in train else np.asarray(train["traj_id"])
         self.train_np = {k: np.asarray(v) for k, v in train.items() if np.asarray(v).ndim == 2}
         self.val_np = (
@@ -491,6 +498,7 @@ class Trainer:
             self.epoch = epoch + 1
             self.history["train_loss"].append(total.tolist())
             self.history["epochs_done"] = self.epoch
+            self._record("adam", self.epoch, cfg.epochs)
             post = {"loss": f"{total.mean().item():.3e}"}
             stop = False
             if self.val_t is not None and cfg.val_every and self.epoch % cfg.val_every == 0:
@@ -513,6 +521,17 @@ class Trainer:
             self._refine()
         self.save()
         return self.history
+
+    def _record(self, phase: str, step: int, budget: int, final: bool = False) -> None:
+        """Append the monitor's per-seed metric to the budget curve at the phase's chosen steps (and
+        at a phase's early end)."""
+        if not self.monitor_points or not (final or step in budget_points(budget, self.monitor_points)):
+            return
+        curve = self.history.setdefault("budget_curve", {"adam": [], "lbfgs": []})
+        if curve[phase] and curve[phase][-1][0] == step:
+            return
+        values = np.asarray(self.monitor(self.model), dtype=np.float64)
+        curve[phase].append([int(step), values.tolist()])
 
     def _bar(self, start: int, total: int, label: str):
         from tqdm import tqdm
@@ -581,6 +600,7 @@ class Trainer:
                     seeds=seeds,
                 )
             hist.append(loss.tolist())
+            self._record("lbfgs", opt.n_iter, cfg.refine_iters, final=bool(opt.done.all()))
             bar.set_postfix({"loss": f"{loss.mean().item():.3e}"})
             if cfg.checkpoint_every and (it + 1) % cfg.checkpoint_every == 0:
                 self.save()

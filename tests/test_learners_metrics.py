@@ -160,6 +160,10 @@ def test_model_prediction_writes_the_contract(tmp_path):
     )  # >= 2 test trajectories
     for ds in ("character", "uniform"):
         assert_png_size(tmp_path / f"fig_rollout_{ds}.png", rollout_size, mpr.ROLLOUT_DPI)
+        assert (tmp_path / f"fig_budget_{ds}.png").is_file()
+    assert "## Training budget (character)" in report
+    curve = json.loads((tmp_path / "run.json").read_text())["timings"]["character"]["ffnn"]["budget_curve"]
+    assert [p[0] for p in curve["adam"]] == [1, 2] and curve["lbfgs"][-1][0] <= 3
 
 
 @pytest.mark.parametrize("name", ["delan-structured", "hnn-structured"])
@@ -173,3 +177,34 @@ def test_warp_rollout_agrees_with_torch_rk4(name):
     ref = rollout(model, q0, qd0, tau, 0.02, substeps=2, backend="torch")
     np.testing.assert_allclose(fast["q"], ref["q"], atol=1e-10)
     np.testing.assert_allclose(fast["energy"], ref["energy"], atol=1e-10)
+
+
+def test_budget_points_are_log_spaced_and_end_at_the_budget():
+    from learners.metrics import budget_points
+
+    assert budget_points(1000, 4) == [1, 10, 100, 1000]
+    assert budget_points(3, 12) == [1, 2, 3]
+    assert budget_points(0, 5) == [] and budget_points(10, 0) == []
+
+
+@pytest.mark.parametrize(
+    ("values", "ratio", "flat"),
+    [
+        ([1.0, 1e-1, 1e-2, 1e-3, 1e-4], 1e-2, False),  # a power law: 100x over the last half (log)
+        ([1.0, 1e-1, 1e-2, 1e-2, 1e-2], 1.0, True),  # flattened at the midpoint
+        ([1.0, 0.9, 0.8, 0.7, 0.6], 0.75, True),
+    ],
+)
+def test_plateau_measures_the_fall_over_the_last_half_of_a_log_budget(values, ratio, flat):
+    from learners.metrics import plateau
+
+    steps = [1, 10, 100, 1000, 10000]  # the tail's start is step 100 (log midpoint)
+    got = plateau(steps, values)
+    assert got["ratio"] == pytest.approx(ratio, rel=1e-12) and got["flat"] is flat
+
+
+def test_plateau_of_a_broken_curve_is_not_flat():
+    from learners.metrics import plateau
+
+    assert plateau([1, 10], [1.0, float("nan")])["flat"] is False
+    assert plateau([5], [1.0])["flat"] is False

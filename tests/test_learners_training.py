@@ -388,3 +388,26 @@ def test_friction_and_actuator_options_train_and_reload(tmp_path, actuator):
     b = model.inverse_t(q, qd, qdd).detach()
     assert (a - b).abs().max().item() <= RESUME_TOL
     assert type(model) is type(tr.model) and model.config == tr.model.config
+
+
+def test_budget_curve_records_held_out_metric_without_changing_training():
+    """A monitor records the held-out tau nMSE at log-spaced steps of both phases; the weights are
+    bit-identical to a run without it, and its last Adam point is the model after Adam."""
+    from learners.metrics import budget_points, stacked_tau_nmse
+
+    data, test = _data(), _data(n=32, seed=1)
+    cfg = _cfg("delan-structured", SEEDS, epochs=6, refine_iters=5)
+    plain = Trainer(cfg, data)
+    plain.run()
+    after_adam = Trainer(_cfg("delan-structured", SEEDS, epochs=6), data)
+    after_adam.run()
+    watched = Trainer(cfg, data, monitor=lambda m: stacked_tau_nmse(m, test), monitor_points=4)
+    hist = watched.run()
+    for k, v in _params(plain.model).items():
+        assert (v - _params(watched.model)[k]).abs().max().item() == 0.0, k
+    curve = hist["budget_curve"]
+    assert [p[0] for p in curve["adam"]] == budget_points(6, 4) == [1, 2, 3, 6]
+    assert [p[0] for p in curve["lbfgs"]][-1] == hist["refine_iters_done"]
+    np.testing.assert_array_equal(curve["adam"][-1][1], stacked_tau_nmse(after_adam.model, test))
+    np.testing.assert_array_equal(curve["lbfgs"][-1][1], stacked_tau_nmse(watched.model, test))
+    assert all(len(p[1]) == len(SEEDS) for p in curve["adam"] + curve["lbfgs"])
