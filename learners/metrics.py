@@ -80,7 +80,8 @@ def tau_nmse(model, arrays: dict[str, np.ndarray], rel_floor: float = 0.0) -> fl
 
 def stacked_tau_nmse(model: StackedModel, arrays: dict[str, np.ndarray], chunk: int = 4096) -> np.ndarray:
     """Per-seed torque nMSE ``[S]`` of a stacked model's inverse model on ``arrays`` ``{q, qd, qdd,
-    tau}`` ``[B, n]`` (samples with a non-finite prediction left out, as in :func:`inverse_metrics`)."""
+    tau}`` ``[B, n]`` (samples with a non-finite prediction left out, as in :func:`inverse_metrics`;
+    NaN for a seed without one finite prediction)."""
     q, qd, qdd, tau = (np.asarray(arrays[k], dtype=np.float64) for k in ("q", "qd", "qdd", "tau"))
     preds = []
     for s in range(0, len(q), chunk):
@@ -88,7 +89,7 @@ def stacked_tau_nmse(model: StackedModel, arrays: dict[str, np.ndarray], chunk: 
             preds.append(_np(model.inverse_t(*(_t(model, x[s : s + chunk]) for x in (q, qd, qdd)))))
     pred = np.concatenate(preds, axis=1)
     ok = np.isfinite(pred).all(-1)
-    return nmse(np.nan_to_num(pred), tau, ok)
+    return np.where(ok.any(-1), nmse(np.nan_to_num(pred), tau, ok), np.nan)  # no valid sample: NaN
 
 
 def budget_points(budget: int, points: int) -> list[int]:
