@@ -61,13 +61,15 @@ def nmse(
     pred: np.ndarray, target: np.ndarray, valid: np.ndarray | None = None, rel_floor: float = 0.0
 ) -> np.ndarray:
     """Per-seed nMSE: pred ``[S, B, n]``, target ``[B, n]`` -> ``[S]`` (variance floor:
-    :func:`floored_variance`)."""
+    :func:`floored_variance`); with ``valid [S, B]`` over the valid samples only, NaN for a seed
+    without one (never a perfect score for a model that predicted nothing)."""
     var = floored_variance(target, rel_floor)
     err = (pred - target[None]) ** 2 / var
     if valid is None:
         return err.mean(axis=(1, 2))
     err = np.where(valid[..., None], err, 0.0)
-    return err.sum(axis=(1, 2)) / np.maximum(valid.sum(axis=1) * target.shape[1], 1)
+    count = valid.sum(axis=1)
+    return np.where(count > 0, err.sum(axis=(1, 2)) / np.maximum(count * target.shape[1], 1), np.nan)
 
 
 def tau_nmse(model, arrays: dict[str, np.ndarray], rel_floor: float = 0.0) -> float:
@@ -89,7 +91,7 @@ def stacked_tau_nmse(model: StackedModel, arrays: dict[str, np.ndarray], chunk: 
             preds.append(_np(model.inverse_t(*(_t(model, x[s : s + chunk]) for x in (q, qd, qdd)))))
     pred = np.concatenate(preds, axis=1)
     ok = np.isfinite(pred).all(-1)
-    return np.where(ok.any(-1), nmse(np.nan_to_num(pred), tau, ok), np.nan)  # no valid sample: NaN
+    return nmse(np.nan_to_num(pred), tau, ok)
 
 
 def budget_points(budget: int, points: int) -> list[int]:

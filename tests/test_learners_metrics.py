@@ -208,3 +208,14 @@ def test_plateau_of_a_broken_curve_is_not_flat():
 
     assert plateau([1, 10], [1.0, float("nan")])["flat"] is False
     assert plateau([5], [1.0])["flat"] is False
+
+
+def test_nmse_of_a_seed_without_a_valid_prediction_is_nan():
+    """A seed that predicted nothing valid gets NaN (left out of the mean), never a perfect 0."""
+    target = np.array([[1.0, 2.0], [3.0, 5.0], [0.0, 1.0]])
+    pred = np.stack([target + 0.1, np.zeros_like(target)])
+    valid = np.array([[True, True, False], [False, False, False]])
+    got = nmse(pred, target, valid)
+    var = np.var(target, axis=0)
+    assert got[0] == pytest.approx(np.mean(0.01 / var), rel=1e-12) and np.isnan(got[1])
+    assert summarize(got)["per_seed"][1] is None and summarize(got)["mean"] == got[0]
