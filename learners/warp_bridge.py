@@ -14,16 +14,18 @@ A torch module holding the stacked weights (anything with ``.spec: MLPSpec`` and
 The kind ("lagrangian" / "hamiltonian") is taken from ``model.kind`` if present, otherwise from
 the reference class, or passed explicitly. Bad shapes raise ``sim.errors.ShapeError``.
 
-Each thread keeps one ``StructuredModel`` per parameter storage (a torch training loop updates its
-weights in place, so every step finds the same one), with its workspaces, captured rollout graphs
-and gradient buffers: a training step allocates nothing in Warp. A forward pass that autograd will
-differentiate keeps its network pass in the model, and its backward reuses it unless another call
-of the same batch size ran in between (then it recomputes: the values are the same either way).
+Each thread keeps, per torch model (for as long as that model lives), one ``StructuredModel`` per
+parameter storage (a torch training loop updates its weights in place, so every step finds the
+same one), with its workspaces, captured rollout graphs and gradient buffers: a training step
+allocates nothing in Warp. A forward pass that autograd will differentiate keeps its network pass
+in the model, and its backward reuses it unless another call of the same batch size ran in between
+(then it recomputes: the values are the same either way).
 """
 
 from __future__ import annotations
 
 import threading
+import weakref
 from collections import OrderedDict
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -49,7 +51,7 @@ __all__ = [
     "warp_rollout",
 ]
 
-CACHE_SIZE = 8  # models kept per thread (least recently used dropped first)
+CACHE_SIZE = 2  # Warp models kept per torch model and thread (least recently used dropped first)
 
 
 @contextmanager
@@ -119,15 +121,23 @@ class _Entry:
 _LOCAL = threading.local()
 
 
-def _entry(spec: MLPSpec, kind: str, params: tuple[torch.Tensor, ...]) -> _Entry:
-    """This thread's cached model for these parameter tensors (made on a miss)."""
-    cache: OrderedDict = getattr(_LOCAL, "cache", None) or OrderedDict()
-    _LOCAL.cache = cache
-    key = (spec, kind, tuple((p.data_ptr(), tuple(p.shape), tuple(p.stride()), p.dtype) for p in params))
+def _entry(owner: Any, kind: str, params: tuple[torch.Tensor, ...]) -> _Entry:
+    """This thread's cached Warp model of torch model ``owner`` on these parameter tensors (made on a
+    miss). The cache lives as long as ``owner`` (a weak key), so dropped models free their Warp
+    workspaces."""
+    per_owner = getattr(_LOCAL, "caches", None)
+    if per_owner is None:
+        per_owner = _LOCAL.caches = weakref.WeakKeyDictionary()
+    cache = per_owner.setdefault(owner, OrderedDict())
+    key = (
+        owner.spec,
+        kind,
+        tuple((p.data_ptr(), tuple(p.shape), tuple(p.stride()), p.dtype) for p in params),
+    )
     entry = cache.get(key)
     if entry is None:
         grads = [torch.zeros(p.shape, dtype=p.dtype) for p in params]
-        entry = _Entry(warp_model(spec, kind, list(params), grads), grads)
+        entry = _Entry(warp_model(owner.spec, kind, list(params), grads), grads)
         cache[key] = entry
         while len(cache) > CACHE_SIZE:
             cache.popitem(last=False)
@@ -146,13 +156,13 @@ def _check_torch(name: str, t: torch.Tensor, params: list[torch.Tensor]) -> None
         raise KernelShapeError(f"{name} and the parameters must be CPU tensors")
 
 
-def _prepare(spec: MLPSpec, kind: str, named: dict[str, torch.Tensor], params: tuple) -> _Entry:
+def _prepare(owner: Any, kind: str, named: dict[str, torch.Tensor], params: tuple) -> _Entry:
     """Check the inputs (raising KernelShapeError) and return the cached model."""
     for name, t in named.items():
         _check_torch(name, t, list(params))
     if not all(p.is_contiguous() for p in params):
         raise KernelShapeError("the parameter tensors must be contiguous")
-    return _entry(spec, kind, params)
+    return _entry(owner, kind, params)
 
 
 def _keep(params: list[torch.Tensor], *inputs: torch.Tensor) -> bool:
@@ -162,10 +172,10 @@ def _keep(params: list[torch.Tensor], *inputs: torch.Tensor) -> bool:
 
 class _DerivFn(torch.autograd.Function):
     @staticmethod
-    def forward(ctx: Any, spec: MLPSpec, kind: str, keep: bool, x, v, tau, *params):
+    def forward(ctx: Any, owner: Any, kind: str, keep: bool, x, v, tau, *params):
         x, v, tau = x.contiguous(), v.contiguous(), tau.contiguous()
         with _shape_errors():
-            e = _prepare(spec, kind, {"q": x, "v": v, "tau": tau}, params)
+            e = _prepare(owner, kind, {"q": x, "v": v, "tau": tau}, params)
             dx, dv = torch.empty_like(x), torch.empty_like(x)
             e.model.check_state("q", _wp(x))
             ctx.token = object() if keep else None
@@ -190,10 +200,10 @@ class _DerivFn(torch.autograd.Function):
 
 class _InverseFn(torch.autograd.Function):
     @staticmethod
-    def forward(ctx: Any, spec: MLPSpec, kind: str, q, v, a, *params):
+    def forward(ctx: Any, owner: Any, kind: str, q, v, a, *params):
         q, v, a = q.contiguous(), v.contiguous(), a.contiguous()
         with _shape_errors():
-            e = _prepare(spec, kind, {"q": q, "v": v, "a": a}, params)
+            e = _prepare(owner, kind, {"q": q, "v": v, "a": a}, params)
             tau = torch.empty_like(q)
             e.model.check_state("q", _wp(q))
             e.take(q.shape[1], None)
@@ -215,10 +225,10 @@ class _InverseFn(torch.autograd.Function):
 
 class _InverseForwardFn(torch.autograd.Function):
     @staticmethod
-    def forward(ctx: Any, spec: MLPSpec, keep: bool, q, qd, qdd, tau, *params):
+    def forward(ctx: Any, owner: Any, keep: bool, q, qd, qdd, tau, *params):
         q, qd, qdd, tau = q.contiguous(), qd.contiguous(), qdd.contiguous(), tau.contiguous()
         with _shape_errors():
-            e = _prepare(spec, "lagrangian", {"q": q, "qd": qd, "qdd": qdd, "tau": tau}, params)
+            e = _prepare(owner, "lagrangian", {"q": q, "qd": qd, "qdd": qdd, "tau": tau}, params)
             tau_hat, qdd_hat = torch.empty_like(q), torch.empty_like(q)
             e.model.check_state("q", _wp(q))
             ctx.token = object() if keep else None
@@ -245,7 +255,7 @@ class _RolloutFn(torch.autograd.Function):
     @staticmethod
     def forward(
         ctx: Any,
-        spec: MLPSpec,
+        owner: Any,
         kind: str,
         dt: float,
         substeps: int,
@@ -258,7 +268,7 @@ class _RolloutFn(torch.autograd.Function):
     ):
         x0, v0, tau = x0.contiguous(), v0.contiguous(), tau.contiguous()
         with _shape_errors():
-            e = _prepare(spec, kind, {"x0": x0, "v0": v0, "tau": tau}, params)
+            e = _prepare(owner, kind, {"x0": x0, "v0": v0, "tau": tau}, params)
             e.take(x0.shape[1], None)
             xs, vs = _wp_rollout(e.model, _wp(x0), _wp(v0), _wp(tau), dt, substeps, method, tape=keep)
         xs_t, vs_t = wp.to_torch(xs), wp.to_torch(vs)
@@ -288,7 +298,7 @@ def warp_forward(
 ) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
     """Lagrangian: qdd [S, B, n]; Hamiltonian: (qdot, pdot). Differentiable w.r.t. all inputs/weights."""
     k, params = model_kind(model, kind), _params(model)
-    dx, dv = _DerivFn.apply(model.spec, k, _keep(params, x, v, tau), x, v, tau, *params)
+    dx, dv = _DerivFn.apply(model, k, _keep(params, x, v, tau), x, v, tau, *params)
     return dv if k == "lagrangian" else (dx, dv)
 
 
@@ -296,7 +306,7 @@ def warp_inverse(
     model: Any, q: torch.Tensor, v: torch.Tensor, a: torch.Tensor, kind: str | None = None
 ) -> torch.Tensor:
     """Inverse model tau [S, B, n] from (q, qd, qdd) or, Hamiltonian, (q, p, pdot)."""
-    return _InverseFn.apply(model.spec, model_kind(model, kind), q, v, a, *_params(model))
+    return _InverseFn.apply(model, model_kind(model, kind), q, v, a, *_params(model))
 
 
 def warp_inverse_forward(
@@ -309,7 +319,7 @@ def warp_inverse_forward(
     params = _params(model)
     keep = _keep(params, q, qd, qdd, tau)
     with _shape_errors():
-        return _InverseForwardFn.apply(model.spec, keep, q, qd, qdd, tau, *params)
+        return _InverseForwardFn.apply(model, keep, q, qd, qdd, tau, *params)
 
 
 def warp_rollout(
@@ -325,7 +335,7 @@ def warp_rollout(
     """Trajectory (x, v), each [S, B, T+1, n], for ZOH torque tau [S, B, T, n] (see warp_kernels.rollout)."""
     k, params = model_kind(model, kind), _params(model)
     keep = _keep(params, x0, v0, tau)
-    args = (model.spec, k, float(dt), int(substeps), method, keep, x0, v0, tau, *params)
+    args = (model, k, float(dt), int(substeps), method, keep, x0, v0, tau, *params)
     return _RolloutFn.apply(*args)
 
 

@@ -156,3 +156,21 @@ def test_shape_mismatch_raises_shape_error() -> None:
         warp_forward(model, q, v, tau[:, :4])
     with pytest.raises(ShapeError, match="dtype"):
         warp_inverse(model, q.float(), v, tau)
+
+
+def test_a_dropped_model_frees_its_cached_warp_model() -> None:
+    """The bridge's per-model cache lives as long as the torch model (no workspaces kept for dead
+    models across a sweep's many trainings)."""
+    import gc
+    import weakref
+
+    from learners import warp_bridge
+
+    model = _model("lagrangian", torch.float64)
+    q, v, tau = (t.requires_grad_(True) for t in _inputs(torch.float64, 2, 5, 2))
+    warp_forward(model, q, v, tau).sum().backward()
+    assert model in warp_bridge._LOCAL.caches
+    ref, before = weakref.ref(model), len(warp_bridge._LOCAL.caches)
+    del model
+    gc.collect()
+    assert ref() is None and len(warp_bridge._LOCAL.caches) == before - 1
