@@ -165,6 +165,24 @@ def _prepare(owner: Any, kind: str, named: dict[str, torch.Tensor], params: tupl
     return _entry(owner, kind, params)
 
 
+def _begin(
+    ctx: Any, owner: Any, kind: str, named: dict[str, torch.Tensor], params: tuple, keep=False
+) -> _Entry:
+    """A forward's start: the checks, the cached model, and its workspace marked as this call's pass
+    (kept for this call's backward when ``keep``)."""
+    e = _prepare(owner, kind, named, params)
+    ctx.entry, ctx.token = e, (object() if keep else None)
+    e.take(next(iter(named.values())).shape[1], ctx.token)
+    return e
+
+
+def _resume(ctx: Any, n_states: int) -> tuple[_Entry, bool]:
+    """A backward's start: the forward's model with zeroed gradient buffers, and whether its workspace
+    still holds the forward's network pass."""
+    ctx.entry.new_grads()
+    return ctx.entry, ctx.entry.release(n_states, ctx.token)
+
+
 def _keep(params: list[torch.Tensor], *inputs: torch.Tensor) -> bool:
     """Whether autograd will run a backward for this call (then its network pass is kept)."""
     return torch.is_grad_enabled() and any(t.requires_grad for t in (*params, *inputs))
@@ -175,22 +193,17 @@ class _DerivFn(torch.autograd.Function):
     def forward(ctx: Any, owner: Any, kind: str, keep: bool, x, v, tau, *params):
         x, v, tau = x.contiguous(), v.contiguous(), tau.contiguous()
         with _shape_errors():
-            e = _prepare(owner, kind, {"q": x, "v": v, "tau": tau}, params)
+            e = _begin(ctx, owner, kind, {"q": x, "v": v, "tau": tau}, params, keep)
             dx, dv = torch.empty_like(x), torch.empty_like(x)
             e.model.check_state("q", _wp(x))
-            ctx.token = object() if keep else None
-            e.take(x.shape[1], ctx.token)
             e.model.deriv(_wp(x), _wp(v), _wp(tau), _wp(dx), _wp(dv), keep=keep)
-        ctx.entry = e
-        ctx.save_for_backward(x, v, tau, dv)
+        ctx.save_for_backward(x, v, tau, dv, *params)  # the weights: torch refuses a changed one
         return dx, dv
 
     @staticmethod
     def backward(ctx: Any, adj_dx: torch.Tensor | None, adj_dv: torch.Tensor | None):
-        x, v, tau, dv = ctx.saved_tensors
-        e = ctx.entry
-        e.new_grads()
-        reuse = e.release(x.shape[1], ctx.token)
+        x, v, tau, dv, *_ = ctx.saved_tensors
+        e, reuse = _resume(ctx, x.shape[1])
         ax, av, at = torch.zeros_like(x), torch.zeros_like(x), torch.zeros_like(x)
         adx = None if adj_dx is None else _wp(adj_dx.contiguous())
         adv = None if adj_dv is None else _wp(adj_dv.contiguous())
@@ -203,21 +216,17 @@ class _InverseFn(torch.autograd.Function):
     def forward(ctx: Any, owner: Any, kind: str, q, v, a, *params):
         q, v, a = q.contiguous(), v.contiguous(), a.contiguous()
         with _shape_errors():
-            e = _prepare(owner, kind, {"q": q, "v": v, "a": a}, params)
+            e = _begin(ctx, owner, kind, {"q": q, "v": v, "a": a}, params)
             tau = torch.empty_like(q)
             e.model.check_state("q", _wp(q))
-            e.take(q.shape[1], None)
             e.model.inverse(_wp(q), _wp(v), _wp(a), _wp(tau))
-        ctx.entry = e
-        ctx.save_for_backward(q, v, a)
+        ctx.save_for_backward(q, v, a, *params)
         return tau
 
     @staticmethod
     def backward(ctx: Any, adj_tau: torch.Tensor):
-        q, v, a = ctx.saved_tensors
-        e = ctx.entry
-        e.new_grads()
-        e.take(q.shape[1], None)
+        q, v, a, *_ = ctx.saved_tensors
+        e, _ = _resume(ctx, q.shape[1])
         aq, av, aa = torch.zeros_like(q), torch.zeros_like(q), torch.zeros_like(q)
         e.model.inverse_vjp(_wp(q), _wp(v), _wp(a), _wp(adj_tau.contiguous()), _wp(aq), _wp(av), _wp(aa))
         return None, None, aq, av, aa, *e.grads_out()
@@ -228,22 +237,17 @@ class _InverseForwardFn(torch.autograd.Function):
     def forward(ctx: Any, owner: Any, keep: bool, q, qd, qdd, tau, *params):
         q, qd, qdd, tau = q.contiguous(), qd.contiguous(), qdd.contiguous(), tau.contiguous()
         with _shape_errors():
-            e = _prepare(owner, "lagrangian", {"q": q, "qd": qd, "qdd": qdd, "tau": tau}, params)
+            e = _begin(ctx, owner, "lagrangian", {"q": q, "qd": qd, "qdd": qdd, "tau": tau}, params, keep)
             tau_hat, qdd_hat = torch.empty_like(q), torch.empty_like(q)
             e.model.check_state("q", _wp(q))
-            ctx.token = object() if keep else None
-            e.take(q.shape[1], ctx.token)
             e.model.inverse_forward(_wp(q), _wp(qd), _wp(qdd), _wp(tau), _wp(tau_hat), _wp(qdd_hat))
-        ctx.entry = e
-        ctx.save_for_backward(q, qd, qdd, qdd_hat)
+        ctx.save_for_backward(q, qd, qdd, qdd_hat, *params)
         return tau_hat, qdd_hat
 
     @staticmethod
     def backward(ctx: Any, adj_tau_hat: torch.Tensor | None, adj_qdd_hat: torch.Tensor | None):
-        q, qd, qdd, qdd_hat = ctx.saved_tensors
-        e = ctx.entry
-        e.new_grads()
-        reuse = e.release(q.shape[1], ctx.token)
+        q, qd, qdd, qdd_hat, *_ = ctx.saved_tensors
+        e, reuse = _resume(ctx, q.shape[1])
         adj = [torch.zeros_like(q) if t is None else t.contiguous() for t in (adj_tau_hat, adj_qdd_hat)]
         out = [torch.zeros_like(q) for _ in range(4)]  # q, qd, qdd, tau
         ins = [_wp(t) for t in (q, qd, qdd, qdd_hat, *adj, *out)]
@@ -268,24 +272,22 @@ class _RolloutFn(torch.autograd.Function):
     ):
         x0, v0, tau = x0.contiguous(), v0.contiguous(), tau.contiguous()
         with _shape_errors():
-            e = _prepare(owner, kind, {"x0": x0, "v0": v0, "tau": tau}, params)
-            e.take(x0.shape[1], None)
+            e = _begin(ctx, owner, kind, {"x0": x0, "v0": v0, "tau": tau}, params)
             xs, vs = _wp_rollout(e.model, _wp(x0), _wp(v0), _wp(tau), dt, substeps, method, tape=keep)
         xs_t, vs_t = wp.to_torch(xs), wp.to_torch(vs)
-        ctx.entry, ctx.traj = e, (xs, vs)  # the arrays the tape knows (rollout_vjp matches them)
+        ctx.traj = (xs, vs)  # the arrays the tape knows (rollout_vjp matches them)
         ctx.dt, ctx.substeps, ctx.method = dt, substeps, method
-        ctx.save_for_backward(tau)
+        ctx.save_for_backward(tau, *params)
         return xs_t, vs_t
 
     @staticmethod
     def backward(ctx: Any, adj_xs: torch.Tensor | None, adj_vs: torch.Tensor | None):
-        (tau,) = ctx.saved_tensors
-        e, (xs, vs) = ctx.entry, ctx.traj
+        tau, *_ = ctx.saved_tensors
+        xs, vs = ctx.traj
         shape = tuple(xs.shape)
         adj_xs = torch.zeros(shape, dtype=tau.dtype) if adj_xs is None else adj_xs.contiguous()
         adj_vs = torch.zeros(shape, dtype=tau.dtype) if adj_vs is None else adj_vs.contiguous()
-        e.new_grads()
-        e.take(shape[1], None)
+        e, _ = _resume(ctx, shape[1])
         a0, b0, at = _wp_rollout_vjp(
             e.model, _wp(tau), ctx.dt, xs, vs, _wp(adj_xs), _wp(adj_vs), ctx.substeps, ctx.method
         )
