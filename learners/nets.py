@@ -127,21 +127,22 @@ class StackedMLP(torch.nn.Module):
         if self.weights[-1].shape[-1] != 1:
             raise ValueError("gradient_hvp needs a scalar-output network")
         last = len(self.weights) - 1
+        weights = [self._layer_weight(k) for k in range(last + 1)]  # scales applied once
         h, hd, cache = x, u, []
         for k in range(last):
-            w = self._layer_weight(k)
+            w = weights[k]
             a = torch.baddbmm(self._layer_bias(k).unsqueeze(1), h, w)
             ad = None if u is None else torch.bmm(hd, w)
             h, d1, d2 = activation_derivs(self.activation, a, 1 if u is None else 2)
             cache.append((d1, d2, ad))
             hd = None if u is None else d1 * ad
-        w_out = self._layer_weight(last)  # [S, width, 1]
+        w_out = weights[last]  # [S, width, 1]
         y = torch.baddbmm(self._layer_bias(last).unsqueeze(1), h, w_out)[..., 0]
         gh = w_out.transpose(1, 2).expand(-1, x.shape[1], -1)  # dy/dh_last [S, B, width]
         ghd = None  # its directional derivative (zero through the linear output layer)
         for k in range(last - 1, -1, -1):
             d1, d2, ad = cache[k]
-            wt = self._layer_weight(k).transpose(1, 2)
+            wt = weights[k].transpose(1, 2)
             ga = gh * d1
             if u is not None:
                 gad = gh * d2 * ad if ghd is None else ghd * d1 + gh * d2 * ad

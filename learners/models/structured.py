@@ -7,8 +7,8 @@ potential ``V(q)``, Euler-Lagrange / Hamilton equations) lives in
 :class:`learners.models.base.StackedModel`. Rollouts (evaluation and the multi-step loss) always run
 in the Warp kernels through :mod:`learners.warp_bridge` (Warp is a hard dependency: a failed import
 is an error, never a slower path). The one-step losses (inverse, forward, the combined pair from one
-network pass, Hamilton's equations) run on the Warp kernels too (``use_warp=True``, the default:
-measured 1.9x faster per DeLaN training step than the torch reference at 10 seeds x 512 samples);
+network pass, Hamilton's equations) run on the Warp kernels too (``use_warp=True``, the default;
+``benchmarks.training``: DeLaN 1.08x the torch reference per epoch, 1.57x per full batch, HNN 0.88x);
 ``use_warp=False`` evaluates the torch reference (the tests' golden model). Both agree to 1e-12
 in float64. ``dynamics(k)`` is the controller's float64 numpy view of seed k on
 the Warp control call (:class:`learners.models.views.WarpDynamics`).
