@@ -54,6 +54,7 @@ from warp_kernels.network_kernels import (
     CPU_FLAGS,
     LANES,
     _mlp2_block,
+    activation_blk_kernel,
     dense_blk_fwd_kernel,
     features_blk_fwd_kernel,
     mlp2_blk_fwd_kernel,
@@ -660,6 +661,7 @@ def rk4_stage_back_kernel(
 
 
 ALL_KERNELS = (
+    activation_blk_kernel,
     features_blk_fwd_kernel,
     features_blk_bwd_kernel,
     dense_blk_fwd_kernel,

@@ -77,6 +77,18 @@ def _act_slope_vec(z: Any, kind: int):
     return h, d
 
 
+@wp.kernel
+def activation_blk_kernel(
+    z_blk_in: wp.array(dtype=Any), kind: int, h_blk_out: wp.array(dtype=Any), d_blk_out: wp.array(dtype=Any)
+):
+    """act(z) and act'(z) of lane vectors (_act_slope_vec: the network kernels' own code path, for
+    the accuracy tests of :mod:`warp_kernels.fastmath`); thread per lane vector."""
+    i = wp.tid()
+    h, d = _act_slope_vec(z_blk_in[i], kind)
+    h_blk_out[i] = h
+    d_blk_out[i] = d
+
+
 # ----------------------------------------------------------------------------- features
 @wp.func
 def _features_block(

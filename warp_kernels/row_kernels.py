@@ -9,12 +9,15 @@ so one state costs as much as sixteen. Here one thread evaluates one state, and 
 a layer's outputs instead: ``row_weights_kernel`` transposes the two hidden layers' weights to
 ``[S, in, out]``, read as ``[S, in, out / 16]`` lane vectors, so row group g of ``W x`` is a sum of
 broadcast multiply-adds ``x_i * W^T[i, g]`` over the inputs (no horizontal sums: ~3x faster than
-dot products of the rows), for the value and each tangent ``act'(z) W jx``. The identity head (a few
-rows) takes lane-vector dot products of its rows (a zero-copy view). Per-state scratch: features
-``x [S, B, n_in]``, ``jx [S, B, n, n_in]``; hidden layers ``h [S, B, G]``, ``jh [S, B, n, G]`` lane
-vectors (``G = width / 16``). The head rows and their
-tangents are written in the layout of ``unpack_blk_kernel`` (with the cached ``L_ii`` and sigmoid
-rows), then ``_control_state`` runs on them. Forward only.
+dot products of the rows). The value and the n tangents ``act'(z) W jx`` are 1 + n columns of one
+small matrix product: each weight load feeds CHUNK = 3 column accumulators (one sweep over the
+weights for n = 2, two for n = 4, where one sweep per column re-streamed the weights from L2 1 + n
+times). The identity head (a few rows) takes lane-wise products of its rows (a zero-copy view), one
+horizontal sum per column. Per-state scratch, column 0 the value and column 1 + k its tangent along
+q_k: features ``x [S, B, 1 + n, n_in]``; hidden layers ``h0, h1 [S, B, 1 + n, G]`` lane vectors
+(``G = width / 16``). The head rows and their tangents are written in the layout of
+``unpack_blk_kernel`` (with the cached ``L_ii`` and sigmoid rows), then ``_control_state`` runs on
+them. Forward only.
 """
 
 from __future__ import annotations
@@ -156,35 +159,69 @@ def control_kernel(
 
 
 # ----------------------------------------------------------------------------- single-state network
+# A layer's value and its n tangents are 1 + n columns that share every weight: the kernels below sweep
+# the weights once per CHUNK columns (CHUNK accumulators per weight load) instead of once per column.
+# The last chunk repeats column n where 1 + n is not a multiple of CHUNK (it writes the same values).
+CHUNK = 3
+
+
 @wp.func
 def _row_features(
     s: int,
     b: int,
     q_in: wp.array3d(dtype=Any),
     sincos_in: wp.array(dtype=wp.int32),
-    x_ws: wp.array3d(dtype=Any),
-    jx_ws: wp.array4d(dtype=Any),
+    x_ws: wp.array4d(dtype=Any),
 ):
-    """Features x(q) [n_in] and dx/dq [n, n_in] of state (s, b) (see features_blk_fwd_kernel)."""
+    """Features of state (s, b) (see features_blk_fwd_kernel) as columns ``x_ws[s, b, 0]`` (x(q),
+    [n_in]) and ``x_ws[s, b, 1 + k]`` (dx/dq_k)."""
     n = q_in.shape[2]
     zero = q_in.dtype(0.0)
     f = int(0)  # noqa: UP018 (a typed, mutable Warp loop variable)
     for j in range(n):
         qj = q_in[s, b, j]
         for k in range(n):
-            jx_ws[s, b, k, f] = zero
+            x_ws[s, b, 1 + k, f] = zero
         if sincos_in[j] != 0:
             for k in range(n):
-                jx_ws[s, b, k, f + 1] = zero
-            x_ws[s, b, f] = wp.sin(qj)
-            x_ws[s, b, f + 1] = wp.cos(qj)
-            jx_ws[s, b, j, f] = wp.cos(qj)
-            jx_ws[s, b, j, f + 1] = -wp.sin(qj)
+                x_ws[s, b, 1 + k, f + 1] = zero
+            x_ws[s, b, 0, f] = wp.sin(qj)
+            x_ws[s, b, 0, f + 1] = wp.cos(qj)
+            x_ws[s, b, 1 + j, f] = wp.cos(qj)
+            x_ws[s, b, 1 + j, f + 1] = -wp.sin(qj)
             f = f + 2
         else:
-            x_ws[s, b, f] = qj
-            jx_ws[s, b, j, f] = q_in.dtype(1.0)
+            x_ws[s, b, 0, f] = qj
+            x_ws[s, b, 1 + j, f] = q_in.dtype(1.0)
             f = f + 1
+
+
+@wp.func
+def _row_store(
+    s: int,
+    b: int,
+    g: int,
+    c0: int,
+    c1: int,
+    c2: int,
+    z0: Any,
+    z1: Any,
+    z2: Any,
+    da_in: Any,
+    act: int,
+    h_blk_out: wp.array4d(dtype=Any),
+):
+    """Write one chunk's columns of row group g: column 0 (c0 = 0) is the value, h = act(z), whose
+    slope da is returned; tangent columns are da * jz (da_in: the value column's slope)."""
+    da = da_in
+    if c0 == 0:
+        h, da = _act_slope_vec(z0, act)
+        h_blk_out[s, b, 0, g] = h
+    else:
+        h_blk_out[s, b, c0, g] = wp.cw_mul(da, z0)
+    h_blk_out[s, b, c1, g] = wp.cw_mul(da, z1)
+    h_blk_out[s, b, c2, g] = wp.cw_mul(da, z2)
+    return da
 
 
 @wp.func
@@ -193,39 +230,31 @@ def _row_layer_narrow(
     b: int,
     wt_blk_in: wp.array3d(dtype=Any),
     b_blk_in: wp.array2d(dtype=Any),
-    x_ws: wp.array3d(dtype=Any),
-    jx_ws: wp.array4d(dtype=Any),
+    x_ws: wp.array4d(dtype=Any),
     act: int,
-    h_blk_out: wp.array3d(dtype=Any),
-    jh_blk_out: wp.array4d(dtype=Any),
+    h_blk_out: wp.array4d(dtype=Any),
 ):
-    """A layer with few (scalar) inputs, the first: row group g of h = act(W x + b) [S, B, G] and of
-    jh = act'(z) W jx [S, B, n, G], as lane-vector multiply-adds over the columns of the transposed
-    weights ``wt [S, in, G]`` (no horizontal sums)."""
-    n = jx_ws.shape[2]
-    for g in range(h_blk_out.shape[2]):
-        z = b_blk_in[s, g]
-        for i in range(wt_blk_in.shape[1]):
-            z = z + x_ws[s, b, i] * wt_blk_in[s, i, g]
-        h, da = _act_slope_vec(z, act)
-        h_blk_out[s, b, g] = h
-        for k in range(n):
-            jz = jx_ws[s, b, k, 0] * wt_blk_in[s, 0, g]
-            for i in range(1, wt_blk_in.shape[1]):
-                jz = jz + jx_ws[s, b, k, i] * wt_blk_in[s, i, g]
-            jh_blk_out[s, b, k, g] = wp.cw_mul(da, jz)
-
-
-@wp.func
-def _row_matvec(s: int, wt_blk_in: wp.array3d(dtype=Any), x_blk_in: wp.array(dtype=Any), g: int, z: Any):
-    """z + row group g of W x, x given as lane vectors: per input lane a broadcast multiply-add of the
-    transposed weights' column block ``wt[s, i, g]``."""
-    acc = z
-    for j in range(x_blk_in.shape[0]):
-        xj = x_blk_in[j]
-        for lane in range(wp.static(LANES)):
-            acc = acc + xj[lane] * wt_blk_in[s, j * wp.static(LANES) + lane, g]
-    return acc
+    """A layer with few (scalar) inputs, the first: row group g of the value h = act(W x + b) and of
+    each tangent act'(z) W dx/dq_k (columns of ``h_blk_out [S, B, 1 + n, G]``), as lane-vector
+    multiply-adds over the columns of the transposed weights ``wt [S, in, G]``, CHUNK columns per
+    weight load."""
+    last = x_ws.shape[2] - 1
+    for g in range(h_blk_out.shape[3]):
+        da = b_blk_in[s, g]
+        for c0 in range(0, last + 1, wp.static(CHUNK)):
+            c1 = wp.min(c0 + 1, last)
+            c2 = wp.min(c0 + 2, last)
+            z0 = da - da
+            if c0 == 0:
+                z0 = b_blk_in[s, g]
+            z1 = da - da
+            z2 = da - da
+            for i in range(wt_blk_in.shape[1]):
+                w = wt_blk_in[s, i, g]
+                z0 = z0 + x_ws[s, b, c0, i] * w
+                z1 = z1 + x_ws[s, b, c1, i] * w
+                z2 = z2 + x_ws[s, b, c2, i] * w
+            da = _row_store(s, b, g, c0, c1, c2, z0, z1, z2, da, act, h_blk_out)
 
 
 @wp.func
@@ -234,36 +263,42 @@ def _row_layer_wide(
     b: int,
     wt_blk_in: wp.array3d(dtype=Any),
     b_blk_in: wp.array2d(dtype=Any),
-    x_blk_in: wp.array3d(dtype=Any),
-    jx_blk_in: wp.array4d(dtype=Any),
+    x_blk_in: wp.array4d(dtype=Any),
     act: int,
-    h_blk_out: wp.array3d(dtype=Any),
-    jh_blk_out: wp.array4d(dtype=Any),
+    h_blk_out: wp.array4d(dtype=Any),
 ):
-    """A layer whose input width is a multiple of 16: row group g of h = act(W x + b) and
-    jh = act'(z) W jx from the transposed weights ``wt [S, in, G]`` (_row_matvec)."""
-    n = jx_blk_in.shape[2]
-    for g in range(h_blk_out.shape[2]):
-        z = _row_matvec(s, wt_blk_in, x_blk_in[s, b], g, b_blk_in[s, g])
-        h, da = _act_slope_vec(z, act)
-        h_blk_out[s, b, g] = h
-        zero = z - z
-        for k in range(n):
-            jz = _row_matvec(s, wt_blk_in, jx_blk_in[s, b, k], g, zero)
-            jh_blk_out[s, b, k, g] = wp.cw_mul(da, jz)
+    """A layer whose input width is a multiple of 16: row group g of h = act(W x + b) and of each
+    tangent act'(z) W jx, from the columns ``x_blk_in [S, B, 1 + n, in / 16]`` and the transposed
+    weights ``wt [S, in, G]``: per input lane a broadcast multiply-add of the column block
+    ``wt[s, i, g]`` into CHUNK column accumulators (one weight load for CHUNK columns)."""
+    last = x_blk_in.shape[2] - 1
+    for g in range(h_blk_out.shape[3]):
+        da = b_blk_in[s, g]
+        for c0 in range(0, last + 1, wp.static(CHUNK)):
+            c1 = wp.min(c0 + 1, last)
+            c2 = wp.min(c0 + 2, last)
+            z0 = da - da
+            if c0 == 0:
+                z0 = b_blk_in[s, g]
+            z1 = da - da
+            z2 = da - da
+            for j in range(x_blk_in.shape[3]):
+                x0 = x_blk_in[s, b, c0, j]
+                x1 = x_blk_in[s, b, c1, j]
+                x2 = x_blk_in[s, b, c2, j]
+                for lane in range(wp.static(LANES)):
+                    w = wt_blk_in[s, j * wp.static(LANES) + lane, g]
+                    z0 = z0 + x0[lane] * w
+                    z1 = z1 + x1[lane] * w
+                    z2 = z2 + x2[lane] * w
+            da = _row_store(s, b, g, c0, c1, c2, z0, z1, z2, da, act, h_blk_out)
 
 
 @wp.func
-def _row_dot(
-    s: int,
-    o: int,
-    w_blk_in: wp.array3d(dtype=Any),
-    x_blk_in: wp.array(dtype=Any),
-):
-    """Row o of W (as in / 16 lane vectors) times the lane-vector input x: a scalar."""
-    acc = wp.dot(w_blk_in[s, o, 0], x_blk_in[0])
-    for j in range(1, w_blk_in.shape[2]):
-        acc = acc + wp.dot(w_blk_in[s, o, j], x_blk_in[j])
+def _lane_sum(v: Any):
+    acc = v[0]
+    for lane in range(1, wp.static(LANES)):
+        acc = acc + v[lane]
     return acc
 
 
@@ -273,16 +308,33 @@ def _row_head(
     b: int,
     w_blk_in: wp.array3d(dtype=Any),
     b_in: wp.array2d(dtype=Any),
-    x_blk_in: wp.array3d(dtype=Any),
-    jx_blk_in: wp.array4d(dtype=Any),
+    x_blk_in: wp.array4d(dtype=Any),
     head_out: wp.array3d(dtype=Any),
     jhead_out: wp.array4d(dtype=Any),
 ):
-    """The identity head: per-state rows head_out[s, b, :rows] and tangents jhead_out[s, b]."""
+    """The identity head: per-state rows head_out[s, b, :rows] and tangents jhead_out[s, b], row o
+    of W (in / 16 lane vectors) against CHUNK columns at a time, lane-wise, one horizontal sum per
+    column at the end."""
+    last = x_blk_in.shape[2] - 1
     for r in range(w_blk_in.shape[1]):
-        head_out[s, b, r] = b_in[s, r] + _row_dot(s, r, w_blk_in, x_blk_in[s, b])
-        for k in range(jx_blk_in.shape[2]):
-            jhead_out[s, b, k, r] = _row_dot(s, r, w_blk_in, jx_blk_in[s, b, k])
+        for c0 in range(0, last + 1, wp.static(CHUNK)):
+            c1 = wp.min(c0 + 1, last)
+            c2 = wp.min(c0 + 2, last)
+            w = w_blk_in[s, r, 0]
+            a0 = wp.cw_mul(w, x_blk_in[s, b, c0, 0])
+            a1 = wp.cw_mul(w, x_blk_in[s, b, c1, 0])
+            a2 = wp.cw_mul(w, x_blk_in[s, b, c2, 0])
+            for j in range(1, w_blk_in.shape[2]):
+                w = w_blk_in[s, r, j]
+                a0 = a0 + wp.cw_mul(w, x_blk_in[s, b, c0, j])
+                a1 = a1 + wp.cw_mul(w, x_blk_in[s, b, c1, j])
+                a2 = a2 + wp.cw_mul(w, x_blk_in[s, b, c2, j])
+            if c0 == 0:
+                head_out[s, b, r] = b_in[s, r] + _lane_sum(a0)
+            else:
+                jhead_out[s, b, c0 - 1, r] = _lane_sum(a0)
+            jhead_out[s, b, c1 - 1, r] = _lane_sum(a1)
+            jhead_out[s, b, c2 - 1, r] = _lane_sum(a2)
 
 
 @wp.func
@@ -300,21 +352,19 @@ def _row_network(
     b1_blk_in: wp.array2d(dtype=Any),
     wh_blk_in: wp.array3d(dtype=Any),
     bh_in: wp.array2d(dtype=Any),
-    x_ws: wp.array3d(dtype=Any),
-    jx_ws: wp.array4d(dtype=Any),
-    h0_blk_ws: wp.array3d(dtype=Any),
-    jh0_blk_ws: wp.array4d(dtype=Any),
-    h1_blk_ws: wp.array3d(dtype=Any),
-    jh1_blk_ws: wp.array4d(dtype=Any),
+    x_ws: wp.array4d(dtype=Any),
+    h0_blk_ws: wp.array4d(dtype=Any),
+    h1_blk_ws: wp.array4d(dtype=Any),
     head_out: wp.array3d(dtype=Any),
     jhead_out: wp.array4d(dtype=Any),
 ):
-    """Features, two hidden layers and the identity head of state (s, b); head rows as
-    unpack_blk_kernel writes them (n_diag cached L_ii and sigmoid rows after the head)."""
-    _row_features(s, b, q_in, sincos_in, x_ws, jx_ws)
-    _row_layer_narrow(s, b, w0t_blk_in, b0_blk_in, x_ws, jx_ws, act, h0_blk_ws, jh0_blk_ws)
-    _row_layer_wide(s, b, w1t_blk_in, b1_blk_in, h0_blk_ws, jh0_blk_ws, act, h1_blk_ws, jh1_blk_ws)
-    _row_head(s, b, wh_blk_in, bh_in, h1_blk_ws, jh1_blk_ws, head_out, jhead_out)
+    """Features, two hidden layers and the identity head of state (s, b) (each as 1 + n columns: the
+    value and its n tangents); head rows as unpack_blk_kernel writes them (n_diag cached L_ii and
+    sigmoid rows after the head)."""
+    _row_features(s, b, q_in, sincos_in, x_ws)
+    _row_layer_narrow(s, b, w0t_blk_in, b0_blk_in, x_ws, act, h0_blk_ws)
+    _row_layer_wide(s, b, w1t_blk_in, b1_blk_in, h0_blk_ws, act, h1_blk_ws)
+    _row_head(s, b, wh_blk_in, bh_in, h1_blk_ws, head_out, jhead_out)
     rows = jhead_out.shape[3]
     alpha = hyper_in[0]
     for i in range(n_diag):
@@ -347,12 +397,9 @@ def row_control_kernel(
     qd_in: wp.array3d(dtype=Any),
     qdd_in: wp.array3d(dtype=Any),
     tau_in: wp.array3d(dtype=Any),
-    x_ws: wp.array3d(dtype=Any),
-    jx_ws: wp.array4d(dtype=Any),
-    h0_blk_ws: wp.array3d(dtype=Any),
-    jh0_blk_ws: wp.array4d(dtype=Any),
-    h1_blk_ws: wp.array3d(dtype=Any),
-    jh1_blk_ws: wp.array4d(dtype=Any),
+    x_ws: wp.array4d(dtype=Any),
+    h0_blk_ws: wp.array4d(dtype=Any),
+    h1_blk_ws: wp.array4d(dtype=Any),
     lhead_ws: wp.array3d(dtype=Any),
     ljhead_ws: wp.array4d(dtype=Any),
     vhead_ws: wp.array3d(dtype=Any),
@@ -378,13 +425,12 @@ def row_control_kernel(
     n = q_in.shape[2]
     _row_network(
         s, b, q_in, sincos_in, hyper_in, n, act, lw0t_blk_in, lb0_blk_in, lw1t_blk_in, lb1_blk_in,
-        lwh_blk_in, lbh_in, x_ws, jx_ws, h0_blk_ws, jh0_blk_ws, h1_blk_ws, jh1_blk_ws, lhead_ws, ljhead_ws,
+        lwh_blk_in, lbh_in, x_ws, h0_blk_ws, h1_blk_ws, lhead_ws, ljhead_ws,
     )  # fmt: skip
     if two_nets != 0:
         _row_network(
             s, b, q_in, sincos_in, hyper_in, 0, act, vw0t_blk_in, vb0_blk_in, vw1t_blk_in, vb1_blk_in,
-            vwh_blk_in, vbh_in, x_ws, jx_ws, h0_blk_ws, jh0_blk_ws, h1_blk_ws, jh1_blk_ws, vhead_ws,
-            vjhead_ws,
+            vwh_blk_in, vbh_in, x_ws, h0_blk_ws, h1_blk_ws, vhead_ws, vjhead_ws,
         )  # fmt: skip
     _control_state(
         kind, lhead_ws, ljhead_ws, vhead_ws, vjhead_ws, v_row, hyper_in, qd_in, qdd_in, tau_in, ld_ws,

@@ -335,7 +335,7 @@ class StructuredModel:
                 return wp.zeros(shape, dtype=self._vec, device=self.device)
 
             g = sp.width // NK.LANES
-            scratch = [z(s, b, sp.n_in), z(s, b, n, sp.n_in), zb(s, b, g), zb(s, b, n, g), zb(s, b, g)]
+            scratch = [z(s, b, 1 + n, sp.n_in), zb(s, b, 1 + n, g), zb(s, b, 1 + n, g)]  # value + n tangents
             views, heads = {}, {}
             for net in net_names(sp):  # transposed hidden weights (filled per call), lane views
                 p = self.params
@@ -346,7 +346,7 @@ class StructuredModel:
                 heads[net] = (z(s, b, hs + cache), z(s, b, n, hs))
             outs = [z(s, b, n) for _ in range(5)] + [z(s, b, n, n), z(s, b), z(s, b)]
             self._ws[key] = RowWorkspace(  # type: ignore[assignment]
-                views, [*scratch, zb(s, b, n, g)], heads, z(s, b, n, n), z(s, b, n, n),
+                views, scratch, heads, z(s, b, n, n), z(s, b, n, n),
                 z(s, b, K.VEC_WS_ROWS, n), z(s, b, n), outs,
             )  # fmt: skip
         return self._ws[key]  # type: ignore[return-value]
