@@ -30,6 +30,13 @@ def _add_data_args(p) -> None:
     p.add_argument(
         "--samples", type=int, default=None, help=f"--dataset uniform: samples ({DEFAULT_UNIFORM_SAMPLES})"
     )
+    p.add_argument(
+        "--data-seed",
+        type=int,
+        default=None,
+        help="--dataset uniform: sampling seed (0, the set `delan train --dataset uniform` trains on; "
+        "another seed gives held-out samples)",
+    )
     p.add_argument("--force", action="store_true", help="allow sizes above the stated limits")
 
 
@@ -97,14 +104,16 @@ def register(sub) -> None:
 
 
 def _check_data_args(args) -> None:
-    """``--samples`` (only with ``--dataset uniform``, within its limit)."""
+    """``--samples`` and ``--data-seed`` (only with ``--dataset uniform``; within their limits)."""
     from experiments import cli_checks as C
 
-    if args.samples is not None and args.dataset != "uniform":
-        from sim.errors import ArgumentError
+    for option, value in (("--samples", args.samples), ("--data-seed", args.data_seed)):
+        if value is not None and args.dataset != "uniform":
+            from sim.errors import ArgumentError
 
-        raise ArgumentError("--samples applies to --dataset uniform only")
+            raise ArgumentError(f"{option} applies to --dataset uniform only")
     C.check_int("--samples", args.samples, minimum=1, limit="samples", force=args.force)
+    C.check_seed("--data-seed", args.data_seed)
 
 
 def load_arrays(args, ds=None) -> tuple[dict, dict | None, str]:
@@ -129,7 +138,8 @@ def load_arrays(args, ds=None) -> tuple[dict, dict | None, str]:
             from experiments.model_prediction import UNIFORM_QDD_LIMITS
 
             n = args.samples if args.samples is not None else DEFAULT_UNIFORM_SAMPLES
-            arrays = generators.uniform(sysm, n, seed=0, qdd_limits=UNIFORM_QDD_LIMITS).arrays
+            seed = args.data_seed if getattr(args, "data_seed", None) is not None else 0
+            arrays = generators.uniform(sysm, n, seed=seed, qdd_limits=UNIFORM_QDD_LIMITS).arrays
     vec = {k: np.asarray(arrays[k]) for k in VECTOR_KEYS if k in arrays}
     if "test" in arrays and np.asarray(arrays["test"]).any() and not np.asarray(arrays["test"]).all():
         t = np.asarray(arrays["test"]).astype(bool)

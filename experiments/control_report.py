@@ -257,6 +257,25 @@ def _supervisor_lines(tr: dict, scales: list[str], eval_s: float) -> list[str]:
     return [*lines, ""]
 
 
+def _calibration_lines(calib: dict, seeds: int) -> list[str]:
+    """The ensemble-calibration table: AUROC (Spearman) of the seeds' torque spread per set."""
+    if not calib:
+        return []
+    sets = list(next(iter(calib.values())))
+    lines = [
+        f"Ensemble calibration ({seeds} seeds): AUROC of the seeds' torque spread for the top-10 % "
+        "errors of their mean (Spearman in brackets); 1x is the held-out test split, 2x..4x recordings "
+        "of the test reference at those velocity scales, `1x+kx` both together (all in the 1x unit):",
+        "",
+        "| model | " + " | ".join(sets) + " |",
+        "|---|" + "---|" * len(sets),
+    ]
+    for model, per_set in calib.items():
+        cells = [f"{_fmt(c['auroc'], '.3f')} ({_fmt(c['spearman'], '.2f')})" for c in per_set.values()]
+        lines.append(f"| {model} | " + " | ".join(cells) + " |")
+    return [*lines, ""]
+
+
 def id_report(metrics: dict) -> str:
     s = metrics["settings"]
     lines = [
@@ -295,6 +314,7 @@ def id_report(metrics: dict) -> str:
                 lines.append(f"| {model} | " + " | ".join(cells) + f" | {_fmt(nm['mean'] if nm else None)} |")
             lines.append("")
         lines += _supervisor_lines(tr, scales, s["eval_s"])
+        lines += _calibration_lines(v.get("calibration") or {}, s["model_seeds"])
         d = v["data"]
         lines += [f"Data: {d['recorded_s']:.0f} s, {d['samples']} samples, stop: {d['stop']}.", ""]
     f = metrics.get("findings") or {}

@@ -16,6 +16,9 @@
    same under :class:`~hil_emulator.supervisor.UncertaintySupervisor`: it holds position once the
    seeds' torque spread passes the 99th percentile of its value on the 1x training data), with the
    time spent in that fallback per scale.
+5. **calibrate** (two or more seeds): does the seeds' torque spread flag where a learned model is
+   wrong? AUROC of the spread for the top-10 % torque errors of the seeds' mean, per model, on the
+   1x test split and on recordings of the test reference at 2x..4x (:func:`calibration_by_scale`).
 
 Model violation (``violations``): ``"motor_encoder"`` -- the encoders sit on the motor side of a
 compliant cable drive, so the controller sees ``q_m = q + tau / K_cable`` (quasi-static cable
@@ -44,7 +47,7 @@ import numpy as np
 from experiments.control_training import fit_sysid, train_delan, train_ffnn
 from experiments.progress import Report, Steps, no_report
 from hil_emulator.controllers import CosineReference
-from learners.ensemble import EnsembleDynamics, uncertainty_threshold
+from learners.ensemble import EnsembleDynamics, evaluate_ensemble, uncertainty_threshold
 from learners.metrics import PASSIVE_VAR_FLOOR, tau_nmse
 from sim.outputs import write_text_atomic
 
@@ -148,14 +151,26 @@ def _controller(model, hw, ref):
     return InverseDynamicsController(model, hw.actuator.law, ref)
 
 
-def collect(system, plant, preset: IdPreset, path: Path, violation: str, seed: int = 0) -> tuple[dict, dict]:
-    """One recording at 1x on the training reference; returns the pipeline's arrays and info."""
+def collect(
+    system,
+    plant,
+    preset: IdPreset,
+    path: Path,
+    violation: str,
+    seed: int = 0,
+    kind: str = "train",
+    scale: float = 1.0,
+) -> tuple[dict, dict]:
+    """One recording with the nominal model's controller on reference ``kind`` at velocity
+    ``scale`` (default: the training data, ``collect_s`` at 1x; other references: ``eval_s``);
+    returns the pipeline's arrays and info."""
     from hil_emulator.emulator import run_episode
     from hil_emulator.mcap_io import McapLogWriter
     from hil_emulator.pipeline import mcap_to_dataset
 
     path.parent.mkdir(parents=True, exist_ok=True)
-    ref = reference("train")
+    ref = reference(kind, scale)
+    duration = preset.collect_s if (kind, scale) == ("train", 1.0) else preset.eval_s
     hw = _hardware(system, seed, violation)
     q0 = ref(0.0)[0]
     meta = {
@@ -165,7 +180,8 @@ def collect(system, plant, preset: IdPreset, path: Path, violation: str, seed: i
             "model": "analytic",
             "seed": str(seed),
             "violation": violation,
-            "duration_s": str(preset.collect_s),
+            "reference": f"{kind} {scale:g}x",
+            "duration_s": str(duration),
         }
     }
     with McapLogWriter(path, metadata=meta) as w:
@@ -173,7 +189,7 @@ def collect(system, plant, preset: IdPreset, path: Path, violation: str, seed: i
             system,
             _controller(plant, hw, ref),
             hw,
-            preset.collect_s,
+            duration,
             plant_model=plant,
             writer=w,
             q0=q0,
@@ -182,6 +198,35 @@ def collect(system, plant, preset: IdPreset, path: Path, violation: str, seed: i
     arrays, _ = mcap_to_dataset(path)
     arrays = {k: np.ascontiguousarray(arrays[k]) for k in ("q", "qd", "qdd", "tau")}
     return arrays, {"recorded_s": res.duration_s, "stop": res.stop_reason, "samples": len(arrays["q"])}
+
+
+def calibration_by_scale(
+    system, plant, preset: IdPreset, out: Path, violation: str, stacks: dict, test_1x: dict
+) -> dict:
+    """Is a learned model's seed spread a warning where it is wrong? Per stacked model of ``stacks``
+    (S >= 2 seeds): the spread-error calibration of the torque (:func:`learners.ensemble.
+    evaluate_ensemble`: AUROC of the spread for the top-10 % errors, Spearman) on the 1x test split
+    (in domain), on a recording of the test reference at each higher scale (out of domain: the
+    paper's velocity extrapolation) and on the 1x split mixed with it, all in the 1x split's unit."""
+    from learners.metrics import floored_variance
+
+    far = {}
+    for scale in preset.scales:
+        if scale != 1.0:
+            path = out / "data" / f"wam4_{violation}_test_{scale:g}x.mcap"
+            rec, _ = collect(system, plant, preset, path, violation, seed=1, kind="test", scale=scale)
+            far[f"{scale:g}x"] = rec
+    unit = floored_variance(np.asarray(test_1x["tau"], dtype=np.float64), 0.0)  # fully actuated
+    keep = ("samples", "auroc", "spearman", "mean_spread", "mean_error", "ensemble_error")
+    res: dict = {}
+    for name, model in stacks.items():
+        sets = {"1x": test_1x} | far
+        sets |= {f"1x+{k}": {c: np.concatenate([test_1x[c], v[c]]) for c in test_1x} for k, v in far.items()}
+        res[name] = {
+            k: {m: v for m, v in evaluate_ensemble(model, d, "tau", scale=unit).items() if m in keep}
+            for k, d in sets.items()
+        }
+    return res
 
 
 def track(
@@ -352,8 +397,13 @@ def run(
                 ens = EnsembleDynamics(dl, tau_scale=np.std(train["tau"], axis=0))
                 fitted["delan-ensemble"] = [ens]
                 supervised["delan-supervised"] = (ens, uncertainty_threshold(ens, sub, SUPERVISOR_QUANTILE))
+        stacks = {"delan": dl} if "delan" in models else {}
+        stacks |= {"ffnn": ff} if "ffnn" in models else {}
+        calib = {}
+        if preset.model_seeds >= 2 and stacks:
+            calib = calibration_by_scale(system, plant, preset, out, violation, stacks, test)
         t_fit = time.perf_counter() - t0
-        log(f"{violation}: models fitted ({t_fit:.0f} s incl. collection)")
+        log(f"{violation}: models fitted ({t_fit:.0f} s incl. collection and calibration)")
         fit = {m: _stats([tau_nmse(x, test, PASSIVE_VAR_FLOOR) for x in ms]) for m, ms in fitted.items()}
         steps.finish(f"{violation}: collect and fit")
         steps.start(f"{violation}: track")
@@ -384,7 +434,12 @@ def run(
                 f"{violation}/{m}: "
                 + ", ".join(f"{k} {v['mse_motor']['mean']:.2e}" for k, v in res[m].items())
             )
-        metrics["variants"][violation] = {"tracking": res, "fit_tau_nmse_test": fit, "data": info}
+        metrics["variants"][violation] = {
+            "tracking": res,
+            "fit_tau_nmse_test": fit,
+            "calibration": calib,
+            "data": info,
+        }
         metrics["timings_s"][violation] = {"collect_fit": t_fit, "track": time.perf_counter() - t0}
         steps.finish(f"{violation}: track")
         if violation == preset.violations[0] and "delan" in fitted:

@@ -15,6 +15,7 @@ degrees of freedom. Units are SI: rad / m, rad/s / m/s, N·m / N, J.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Protocol, runtime_checkable
 
 import numpy as np
@@ -60,9 +61,10 @@ def batched_inverse_at(
 
 def terms_at(
     model: DynamicsModel, q: list[float], qd: list[float], qd_energy: list[float]
-) -> tuple[list[list[float]], list[float], float, float]:
+) -> tuple[Sequence[Sequence[float]], Sequence[float], float, float]:
     """``(A, b, T, V)`` at one state: the inverse model's affine form ``inverse(q, qd, qdd) = A qdd + b``
-    (``A [n][n]``: H for a model without an actuator map; ``b = inverse(q, qd, 0)``) and the energy
+    (``A [n][n]``: H for a model without an actuator map; ``b = inverse(q, qd, 0)``; rows and ``b``
+    are sequences of floats: lists or tuples) and the energy
     ``T(q, qd_energy)``, ``V(q)`` (J). ``model.terms_at`` if the model has it (one evaluation), else
     :func:`batched_terms_at`."""
     fast = getattr(model, "terms_at", None)

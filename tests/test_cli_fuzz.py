@@ -115,6 +115,7 @@ COMMANDS: dict[str, tuple[list[str], dict[str, object]]] = {
             "--refine-iters": Int(0),
             "--refine-samples": Int(0),
             "--samples": Int(10**30),  # only with --dataset uniform: any value is refused with --data
+            "--data-seed": Int(10**30),  # the same
             "--lr": Float(0, None, True),
             "--lr-min": Float(0, None, True),
             "--weight-decay": Float(0),
@@ -132,7 +133,7 @@ COMMANDS: dict[str, tuple[list[str], dict[str, object]]] = {
     ),
     "evaluate": (
         ["evaluate", "{ckpt}", "--data", "{tiny}", "--out", "{out_json}"],
-        {"--samples": Int(10**30), "--beyond": Float(1, 100, lo_open=True)},
+        {"--samples": Int(10**30), "--data-seed": Int(10**30), "--beyond": Float(1, 100, lo_open=True)},
     ),
     "rollout": (
         ["rollout", "{ckpt}", "--out", "{out_npz}"],

@@ -308,9 +308,10 @@ def test_cli_rejects_an_unknown_system():
         )
 
 
-def test_tiny_id_control_run_with_an_ensemble_reports_the_supervisor(tmp_path):
+def test_tiny_id_control_run_with_an_ensemble_reports_the_supervisor_and_calibration(tmp_path):
     """With two DeLaN seeds the run also tracks with their ensemble mean and under the uncertainty
-    supervisor (threshold from the 1x training data), and reports the time spent in the fallback."""
+    supervisor (threshold from the 1x training data), reports the time spent in the fallback, and
+    the spread's calibration on the 1x test split, a 2x recording and both mixed."""
     preset = idc.IdPreset(
         "tiny",
         collect_s=4.0,
@@ -335,3 +336,11 @@ def test_tiny_id_control_run_with_an_ensemble_reports_the_supervisor(tmp_path):
     report = (tmp_path / "report.md").read_text()
     assert "Uncertainty supervisor" in report and "delan-supervised: time in fallback" in report
     assert "| delan-ensemble | " in report.split("## Controller-step latency")[1]
+    cal = saved["variants"]["none"]["calibration"]
+    assert set(cal) == {"delan"} and set(cal["delan"]) == {"1x", "2x", "1x+2x"}
+    sizes = {k: c["samples"] for k, c in cal["delan"].items()}
+    assert sizes["1x+2x"] == sizes["1x"] + sizes["2x"] > 0
+    for c in cal["delan"].values():
+        assert 0.0 <= c["auroc"] <= 1.0 and -1.0 <= c["spearman"] <= 1.0 and c["mean_spread"] > 0
+    assert "Ensemble calibration (2 seeds)" in report
+    assert "| delan | " in report.split("Ensemble calibration")[1]

@@ -75,7 +75,8 @@ class ControlCall:
     """Every quantity a controller needs at fixed states, captured (``StructuredModel.recorded_control``).
 
     Inputs ``q, qd, qdd, tau [S, B, n]`` (S = 1 for one chosen seed), views of one contiguous
-    ``inputs [4, S, B, n]`` (so one write can fill several). Outputs, in (q, qd)
+    ``inputs [4, S, B, n]`` (so one write can fill several). Outputs (views, in this order, of one
+    contiguous ``out_buffer``, so one read can get all), in (q, qd)
     coordinates for both kinds: ``qdd_out`` the forward model at ``tau``; ``hqdd, c, g`` and their sum
     ``tau_out`` the inverse model at ``qdd``; ``h [S, B, n, n]`` the mass matrix H; ``t, v [S, B]`` the
     kinetic energy at ``qd`` and the potential (J). Write the inputs, ``run()``, read the outputs."""
@@ -94,6 +95,7 @@ class ControlCall:
     v: wp.array
     graph: Any
     inputs: wp.array  # [4, S, B, n]: q, qd, qdd, tau
+    out_buffer: wp.array  # [5 SBn + SBn^2 + 2 SB]: qdd_out, hqdd, c, g, tau_out, h, t, v (flattened)
 
     @property
     def outputs(self) -> list[wp.array]:

@@ -10,6 +10,7 @@ the given point and run the hand-written adjoint kernels (no ``wp.Tape``).
 
 from __future__ import annotations
 
+import math
 import threading
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any
@@ -163,13 +164,19 @@ class StructuredModel:
 
         inputs = z(4, s, b, n)
         ins = [inputs[k] for k in range(4)]
-        outs = [z(s, b, n) for _ in range(5)] + [z(s, b, n, n), z(s, b), z(s, b)]
+        shapes = [(s, b, n)] * 5 + [(s, b, n, n), (s, b), (s, b)]
+        buffer = z(sum(math.prod(x) for x in shapes))  # one buffer: one read gets every output
+        outs, offset = [], 0
+        for shape in shapes:
+            ptr = buffer.ptr + offset * buffer.strides[0]
+            outs.append(wp.array(ptr=ptr, shape=shape, dtype=self.scalar, device=self.device))
+            offset += math.prod(shape)
 
         def call() -> None:
             model.control(*ins, outs)
 
         call()  # allocates the workspaces outside the capture
-        return ControlCall(*ins, *outs, capture_graph(self.device, call), inputs)
+        return ControlCall(*ins, *outs, capture_graph(self.device, call), inputs, buffer)
 
     def seed_model(self, seed: int) -> StructuredModel:
         """Seed ``seed`` alone as a one-seed StructuredModel on views of this model's weights and

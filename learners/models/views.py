@@ -28,6 +28,7 @@ scales included) in numpy.
 
 from __future__ import annotations
 
+import struct
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -160,7 +161,16 @@ class _Captured:
     tau: np.ndarray
     out: list[np.ndarray]  # qdd, H qdd, c, g, tau, H, T, V
     flat: np.ndarray  # the inputs q, qd, qdd, tau as one flat view [4 S B n]
+    flat_out: np.ndarray  # the outputs as one flat view (ControlCall.out_buffer)
     zero: list[bool] = field(default_factory=lambda: [True, True])  # qdd, tau buffers hold zeros
+
+    def __post_init__(self) -> None:
+        # one state (S = B = 1): struct reads and writes of the raw buffers (~1 us less per tick than
+        # numpy item assignment and slicing, a tenth of the controller's budget)
+        n = self.q.shape[-1]
+        self.in_mv, self.out_mv = memoryview(self.flat), memoryview(self.flat_out)
+        self.pack2, self.pack3 = struct.Struct(f"{2 * n}d"), struct.Struct(f"{3 * n}d")
+        self.unpack_out = struct.Struct(f"{self.flat_out.size}d")
 
     def load(self, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray | None, tau: np.ndarray | None) -> None:
         """Write the inputs (None: zero, written only if the buffer does not hold zeros already)."""
@@ -205,6 +215,7 @@ class WarpDynamics:
         self._captured: dict[int, _Captured] = {}
         self._bigs: dict[int, tuple] = {}  # padded batch size -> buffers (_big)
         self._last: tuple[list, list[np.ndarray]] | None = None  # (q rows, outputs) of the last evaluation
+        self._zeros = [0.0] * self.n_dof
         self.prepare(1)
 
     def prepare(self, *n_states: int) -> None:
@@ -231,7 +242,8 @@ class WarpDynamics:
             call = self.warp_model.recorded_control(b)
             flat = call.inputs.numpy()
             bufs = list(flat)  # q, qd, qdd, tau [S, B, n] (views)
-            self._captured[b] = _Captured(call, *bufs, [a.numpy() for a in call.outputs], flat.reshape(-1))
+            outs = [a.numpy() for a in call.outputs]
+            self._captured[b] = _Captured(call, *bufs, outs, flat.reshape(-1), call.out_buffer.numpy())
         return self._captured[b]
 
     def _run(self, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray | None, tau: np.ndarray | None):
@@ -298,34 +310,45 @@ class WarpDynamics:
         return {k: self._ret(o) for k, o in zip(keys, out, strict=True)}
 
     # ---- one state (sim.protocol.inverse_at / terms_at) -----------------------------------------
-    def _one(self, q: list[float], qd: list[float], qdd: list[float] | None) -> list[np.ndarray]:
-        """The outputs ``[1, 1, ...]`` of the captured B = 1 call at one state of this seed."""
+    def _one(self, q: list[float], qd: list[float], qdd: list[float] | None) -> tuple[float, ...]:
+        """Every output of the captured B = 1 call at one state of this seed, flattened (the order of
+        ``ControlCall.out_buffer``: qdd, H qdd, c, g, tau [n] each, H [n * n], T, V)."""
         if not self.single:
             raise ValueError("a single-state evaluation needs one seed: use model.dynamics(k)")
         c = self._captured[1]
         if qdd is not None:  # one write: q, qd, qdd are consecutive in the flat inputs (S = B = 1)
-            c.flat[: 3 * self.n_dof] = [*q, *qd, *qdd]
-        else:
-            zeros = [] if c.zero[0] else [0.0] * self.n_dof  # clear qdd unless it holds zeros
-            c.flat[: 2 * self.n_dof + len(zeros)] = [*q, *qd, *zeros]
+            c.pack3.pack_into(c.in_mv, 0, *q, *qd, *qdd)
+        elif c.zero[0]:
+            c.pack2.pack_into(c.in_mv, 0, *q, *qd)
+        else:  # clear qdd
+            c.pack3.pack_into(c.in_mv, 0, *q, *qd, *self._zeros)
         c.zero[0] = qdd is None
         c.call.run()
         self._last = None  # the buffers the cache refers to have changed
-        return c.out
+        return c.unpack_out.unpack_from(c.out_mv)
 
     def inverse_at(self, q: list[float], qd: list[float], qdd: list[float]) -> list[float]:
         """``tau = H qdd + c + g`` (n floats) at one state: one captured kernel call."""
-        return self._one(q, qd, qdd)[4][0, 0].tolist()
+        n = self.n_dof
+        return list(self._one(q, qd, qdd)[4 * n : 5 * n])
 
     def terms_at(
         self, q: list[float], qd: list[float], qd_energy: list[float]
-    ) -> tuple[list[list[float]], list[float], float, float]:
-        """``(H, b = c + g, T(q, qd_energy) = 1/2 qd_e^T H qd_e, V)`` at one state: one kernel call."""
+    ) -> tuple[list[tuple[float, ...]], tuple[float, ...], float, float]:
+        """``(H, b = c + g, T(q, qd_energy) = 1/2 qd_e^T H qd_e, V)`` at one state: one kernel call.
+        H's rows and b are tuples (slices of the call's one read; plain loops: generator expressions
+        and ``zip`` cost microseconds here)."""
+        n = self.n_dof
         out = self._one(q, qd, None)
-        h = out[5][0, 0].tolist()
-        rows = zip(qd_energy, h, strict=True)
-        t = 0.5 * sum(vi * hij * vj for vi, row in rows for hij, vj in zip(row, qd_energy, strict=True))
-        return h, out[4][0, 0].tolist(), t, float(out[7][0, 0])
+        k = 5 * n
+        h = [out[k + i * n : k + i * n + n] for i in range(n)]
+        t = 0.0
+        for i in range(n):
+            row, acc = h[i], 0.0
+            for j in range(n):
+                acc += row[j] * qd_energy[j]
+            t += qd_energy[i] * acc
+        return h, out[4 * n : k], 0.5 * t, out[-1]
 
     def terms_batch(
         self, q: np.ndarray, qd: np.ndarray, qd_energy: np.ndarray
