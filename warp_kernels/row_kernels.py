@@ -197,6 +197,17 @@ def _row_features(
 
 
 @wp.func
+def _row_chunk(c0: int, last: int, bias: Any):
+    """The chunk of columns from c0: its other two column indices (repeating the last column past
+    the end) and its accumulators' start, the bias for the value column (c0 = 0), zero otherwise."""
+    zero = bias - bias
+    z0 = zero
+    if c0 == 0:
+        z0 = bias
+    return wp.min(c0 + 1, last), wp.min(c0 + 2, last), z0, zero, zero
+
+
+@wp.func
 def _row_store(
     s: int,
     b: int,
@@ -242,13 +253,7 @@ def _row_layer_narrow(
     for g in range(h_blk_out.shape[3]):
         da = b_blk_in[s, g]
         for c0 in range(0, last + 1, wp.static(CHUNK)):
-            c1 = wp.min(c0 + 1, last)
-            c2 = wp.min(c0 + 2, last)
-            z0 = da - da
-            if c0 == 0:
-                z0 = b_blk_in[s, g]
-            z1 = da - da
-            z2 = da - da
+            c1, c2, z0, z1, z2 = _row_chunk(c0, last, b_blk_in[s, g])
             for i in range(wt_blk_in.shape[1]):
                 w = wt_blk_in[s, i, g]
                 z0 = z0 + x_ws[s, b, c0, i] * w
@@ -275,13 +280,7 @@ def _row_layer_wide(
     for g in range(h_blk_out.shape[3]):
         da = b_blk_in[s, g]
         for c0 in range(0, last + 1, wp.static(CHUNK)):
-            c1 = wp.min(c0 + 1, last)
-            c2 = wp.min(c0 + 2, last)
-            z0 = da - da
-            if c0 == 0:
-                z0 = b_blk_in[s, g]
-            z1 = da - da
-            z2 = da - da
+            c1, c2, z0, z1, z2 = _row_chunk(c0, last, b_blk_in[s, g])
             for j in range(x_blk_in.shape[3]):
                 x0 = x_blk_in[s, b, c0, j]
                 x1 = x_blk_in[s, b, c1, j]
