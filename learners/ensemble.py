@@ -137,6 +137,17 @@ def ensemble_rollout(
 
 
 # ---------------------------------------------------------------------------------------------- in the loop
+def _seed_stats(x: np.ndarray, spread: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
+    """Mean and (population) std over the seed axis 0 of ``x [S, ...]`` by ufunc reductions: a
+    controller tick's few numbers, where ``ndarray.mean`` / ``std`` cost ~5-15 us each in Python."""
+    inv = 1.0 / x.shape[0]
+    mean = np.add.reduce(x, 0) * inv
+    if not spread:
+        return mean, None
+    d = x - mean
+    return mean, np.sqrt(np.add.reduce(d * d, 0) * inv)
+
+
 class EnsembleDynamics:
     """The mean over the seeds of a stacked model as a float64 numpy DynamicsModel, remembering the
     seeds' spread of its last call: for controllers that act on the ensemble mean and a supervisor
@@ -174,10 +185,11 @@ class EnsembleDynamics:
         ``max_j std_j / tau_scale_j``."""
         return (np.asarray(tau_std) / self.tau_scale).max(axis=-1)
 
-    def _tau_uncertainty(self, tau_seeds: np.ndarray) -> float:
-        """``uncertainty`` of one state's ``[S, n]`` torques."""
-        self.uncertainty = float(self.uncertainties(tau_seeds.std(axis=0)))
-        return self.uncertainty
+    def _tau_uncertainty(self, tau_seeds: np.ndarray) -> np.ndarray:
+        """Sets ``uncertainty`` from one state's ``[S, n]`` torques; returns their mean ``[n]``."""
+        mean, std = _seed_stats(tau_seeds)
+        self.uncertainty = float(self.uncertainties(std))
+        return mean
 
     def inverse(self, q, qd, qdd) -> np.ndarray:
         out = self._mean(self.all.inverse(q, qd, qdd))
@@ -200,29 +212,36 @@ class EnsembleDynamics:
         t, v = self.all.energy(q, qd)
         return self._mean(t), self._mean(v)
 
+    def _seeds_at(self, q, qd, qdd) -> list[np.ndarray] | None:
+        """Every seed's outputs at one state by the view's captured all-seeds call (the Warp view's
+        ``seeds_at``: [S, ...] views), or None for a view without one."""
+        fast = getattr(self.all, "seeds_at", None)
+        return None if fast is None else fast(list(q), list(qd), None if qdd is None else list(qdd))
+
     def inverse_at(self, q: list[float], qd: list[float], qdd: list[float]) -> list[float]:
         """The seeds' mean ``tau`` at one state (one all-seeds evaluation); sets ``uncertainty``."""
-        tau = np.asarray(self.all.inverse(np.array([q]), np.array([qd]), np.array([qdd])))[:, 0]
-        self._tau_uncertainty(tau)
-        return tau.mean(axis=0).tolist()
+        seeds = self._seeds_at(q, qd, qdd)
+        if seeds is not None:
+            tau = seeds[4]
+        else:
+            tau = np.asarray(self.all.inverse(np.array([q]), np.array([qd]), np.array([qdd])))[:, 0]
+        return self._tau_uncertainty(tau).tolist()
 
     def terms_at(self, q, qd, qd_energy) -> tuple[list[list[float]], list[float], float, float]:
         """The seeds' mean ``(A, b, T, V)`` at one state; ``uncertainty`` from the spread of ``b`` (the
-        torque at zero acceleration). One all-seeds evaluation where the view has ``terms`` (the Warp
-        view: A = H, T = 1/2 qd_e^T H qd_e is linear in H), else :func:`sim.protocol.batched_terms_at`
-        on the mean."""
-        terms = getattr(self.all, "terms", None)
-        if terms is None:
+        torque at zero acceleration). One captured all-seeds evaluation where the view has ``seeds_at``
+        (the Warp view: A = H, T = 1/2 qd_e^T H qd_e is linear in H), else
+        :func:`sim.protocol.batched_terms_at` on the mean."""
+        seeds = self._seeds_at(q, qd, None)
+        if seeds is None:
             out = batched_terms_at(self, q, qd, qd_energy)
             self.uncertainty = float(self.uncertainties(self.last_tau_std[0]))  # b's row
             return out
-        res = terms(np.array([q]), np.array([qd]))
-        b_seeds = res["tau"][:, 0]
-        self._tau_uncertainty(b_seeds)
-        h = res["H"][:, 0].mean(axis=0)
+        b = self._tau_uncertainty(seeds[4])
+        h = _seed_stats(seeds[5], spread=False)[0]
         ve = np.asarray(qd_energy, dtype=np.float64)
-        t, v = float(0.5 * ve @ h @ ve), float(res["V"][:, 0].mean())
-        return h.tolist(), b_seeds.mean(axis=0).tolist(), t, v
+        t, v = float(0.5 * ve @ h @ ve), float(_seed_stats(seeds[7], spread=False)[0])
+        return h.tolist(), b.tolist(), t, v
 
 
 def uncertainty_threshold(ensemble: EnsembleDynamics, arrays: dict[str, np.ndarray], quantile: float = 0.99):

@@ -186,6 +186,28 @@ def test_decomposition_and_terms_of_the_warp_view():
     _close(terms["qdd"], SeedDynamics(model, 1).forward(q, qd, x))
 
 
+@pytest.mark.parametrize("name", ["delan-structured", "hnn-structured"])
+def test_all_seeds_single_state_call_equals_each_seed(name):
+    """``seeds_at`` (the ensemble's tick: one captured all-seeds call) gives each seed's own
+    single-state results bit for bit, with and without an acceleration; a seed view refuses it."""
+    model = _model(name)
+    view = model.dynamics()
+    q, qd, x = (a[0].tolist() for a in _states(b=1, seed=8))
+    for qdd in (x, None):
+        out = [np.array(o) for o in view.seeds_at(q, qd, qdd)]
+        for k in range(len(SEEDS)):
+            seed = model.dynamics(k)
+            if qdd is not None:
+                np.testing.assert_array_equal(out[4][k], inverse_at(seed, q, qd, qdd))
+            else:
+                h, b, _, v = terms_at(seed, q, qd, qd)
+                np.testing.assert_array_equal(out[5][k], h)
+                np.testing.assert_array_equal(out[4][k], b)
+                assert out[7][k] == v
+    with pytest.raises(ValueError, match="every seed"):
+        model.dynamics(0).seeds_at(q, qd, None)
+
+
 def test_view_is_a_snapshot_of_the_weights():
     model = _model("delan-structured")
     q, qd, x = _states(seed=7)

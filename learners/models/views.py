@@ -165,12 +165,25 @@ class _Captured:
     zero: list[bool] = field(default_factory=lambda: [True, True])  # qdd, tau buffers hold zeros
 
     def __post_init__(self) -> None:
-        # one state (S = B = 1): struct reads and writes of the raw buffers (~1 us less per tick than
+        # one state (B = 1): struct reads and writes of the raw buffers (~1 us less per tick than
         # numpy item assignment and slicing, a tenth of the controller's budget)
-        n = self.q.shape[-1]
+        m = self.q.size  # S B n floats per input
         self.in_mv, self.out_mv = memoryview(self.flat), memoryview(self.flat_out)
-        self.pack2, self.pack3 = struct.Struct(f"{2 * n}d"), struct.Struct(f"{3 * n}d")
+        self.pack2, self.pack3 = struct.Struct(f"{2 * m}d"), struct.Struct(f"{3 * m}d")
         self.unpack_out = struct.Struct(f"{self.flat_out.size}d")
+        self.per_seed = [o[:, 0] for o in self.out]  # B = 1: [S, ...] views of every output
+
+    def load_one(self, q: list[float], qd: list[float], qdd: list[float] | None, zeros: list[float]) -> None:
+        """Write one state (n floats each; qdd None: zero) for every seed of a B = 1 call: one struct
+        write of the consecutive q, qd, qdd blocks of the flat inputs (``zeros``: n zeros)."""
+        s = self.q.shape[0]
+        if qdd is not None:
+            self.pack3.pack_into(self.in_mv, 0, *(q * s), *(qd * s), *(qdd * s))
+        elif self.zero[0]:
+            self.pack2.pack_into(self.in_mv, 0, *(q * s), *(qd * s))
+        else:  # clear qdd
+            self.pack3.pack_into(self.in_mv, 0, *(q * s), *(qd * s), *(zeros * s))
+        self.zero[0] = qdd is None
 
     def load(self, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray | None, tau: np.ndarray | None) -> None:
         """Write the inputs (None: zero, written only if the buffer does not hold zeros already)."""
@@ -316,16 +329,22 @@ class WarpDynamics:
         if not self.single:
             raise ValueError("a single-state evaluation needs one seed: use model.dynamics(k)")
         c = self._captured[1]
-        if qdd is not None:  # one write: q, qd, qdd are consecutive in the flat inputs (S = B = 1)
-            c.pack3.pack_into(c.in_mv, 0, *q, *qd, *qdd)
-        elif c.zero[0]:
-            c.pack2.pack_into(c.in_mv, 0, *q, *qd)
-        else:  # clear qdd
-            c.pack3.pack_into(c.in_mv, 0, *q, *qd, *self._zeros)
-        c.zero[0] = qdd is None
+        c.load_one(q, qd, qdd, self._zeros)
         c.call.run()
         self._last = None  # the buffers the cache refers to have changed
         return c.unpack_out.unpack_from(c.out_mv)
+
+    def seeds_at(self, q: list[float], qd: list[float], qdd: list[float] | None) -> list[np.ndarray]:
+        """Every seed's outputs at one state (n floats each; qdd None: zero) from the captured
+        all-seeds B = 1 call: ``[qdd, H qdd, c, g, tau [S, n], H [S, n, n], T, V [S]]``, views of the
+        call's buffers (valid up to the next evaluation). For an ensemble's controller tick."""
+        if self.single:
+            raise ValueError("seeds_at evaluates every seed: use model.dynamics()")
+        c = self._captured[1]
+        c.load_one(q, qd, qdd, self._zeros)
+        c.call.run()
+        self._last = None
+        return c.per_seed
 
     def inverse_at(self, q: list[float], qd: list[float], qdd: list[float]) -> list[float]:
         """``tau = H qdd + c + g`` (n floats) at one state: one captured kernel call."""
