@@ -6,7 +6,7 @@ only arithmetic, ``floor``, ``where`` and a bit cast -- exp by Cody-Waite range 
 polynomial, ``log1p`` of ``e`` in (0, 1] by the atanh series -- so an unrolled 16-lane loop becomes
 AVX-512 code.
 
-Accuracy (``tests/test_warp_kernels.py`` checks both against numpy over the whole range):
+Accuracy (``tests/test_warp_fastmath.py`` checks both against numpy over the whole range):
 - float32: degree-6 exp, series to s^15; relative error < 1e-6 (a few float32 ulp).
 - float64: degree-13 Taylor exp (tanh by an expm1 of the same reduction), series to s^33 (both
   truncations < 2e-17); relative error < 1e-15 (a few float64 ulp), so the float64 kernels stay
