@@ -4,6 +4,8 @@ of ``wp.array``s; no kernels here)."""
 
 from __future__ import annotations
 
+import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -122,3 +124,15 @@ class RecordedCall:
     def run(self) -> wp.array:
         wp.capture_launch(self.graph)
         return self.out
+
+
+def one_buffer(shapes: Sequence[tuple[int, ...]], dtype: Any, device: Any) -> tuple[wp.array, list[wp.array]]:
+    """A zeroed 1-D buffer and contiguous arrays of these shapes laid one after the other in it
+    (views: no copy; keep the buffer as long as the views)."""
+    buffer = wp.zeros(sum(math.prod(x) for x in shapes), dtype=dtype, device=device)
+    views, offset = [], 0
+    for shape in shapes:
+        ptr = buffer.ptr + offset * buffer.strides[0]
+        views.append(wp.array(ptr=ptr, shape=shape, dtype=dtype, device=device))
+        offset += math.prod(shape)
+    return buffer, views

@@ -10,7 +10,6 @@ the given point and run the hand-written adjoint kernels (no ``wp.Tape``).
 
 from __future__ import annotations
 
-import math
 import threading
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any
@@ -22,7 +21,7 @@ from warp_kernels import kernels as K
 from warp_kernels import lane_dynamics as LD
 from warp_kernels import network_kernels as NK
 from warp_kernels import row_kernels as RK
-from warp_kernels.buffers import ControlCall, NetBuffers, RecordedCall, RowWorkspace, Workspace
+from warp_kernels.buffers import ControlCall, NetBuffers, RecordedCall, RowWorkspace, Workspace, one_buffer
 from warp_kernels.errors import KernelShapeError
 from warp_kernels.spec import MLPSpec, head_size, net_names, param_shapes
 
@@ -158,19 +157,10 @@ class StructuredModel:
         ``.run()``, read the outputs (see ControlCall). The weights are read at each run."""
         model = self if seed is None else self.seed_model(seed)
         s, b, n = model.n_seeds, int(n_states), self.n_dof
-
-        def z(*shape: int) -> wp.array:
-            return wp.zeros(shape, dtype=self.scalar, device=self.device)
-
-        inputs = z(4, s, b, n)
+        inputs = wp.zeros((4, s, b, n), dtype=self.scalar, device=self.device)
         ins = [inputs[k] for k in range(4)]
         shapes = [(s, b, n)] * 5 + [(s, b, n, n), (s, b), (s, b)]
-        buffer = z(sum(math.prod(x) for x in shapes))  # one buffer: one read gets every output
-        outs, offset = [], 0
-        for shape in shapes:
-            ptr = buffer.ptr + offset * buffer.strides[0]
-            outs.append(wp.array(ptr=ptr, shape=shape, dtype=self.scalar, device=self.device))
-            offset += math.prod(shape)
+        buffer, outs = one_buffer(shapes, self.scalar, self.device)  # one read gets every output
 
         def call() -> None:
             model.control(*ins, outs)
