@@ -204,6 +204,10 @@ def test_all_seeds_single_state_call_equals_each_seed(name):
                 np.testing.assert_array_equal(out[5][k], h)
                 np.testing.assert_array_equal(out[4][k], b)
                 assert out[7][k] == v
+    view.terms(np.array([q]), np.array([qd]), tau=np.array([x]))  # the same B = 1 buffers, with a tau
+    free = np.array(view.seeds_at(q, qd, None)[0])  # the forward output is at tau = 0 again
+    at_rest = view.forward(np.array([q]), np.array([qd]), np.zeros((1, N_DOF)))[:, 0]
+    np.testing.assert_array_equal(free, at_rest)
     with pytest.raises(ValueError, match="every seed"):
         model.dynamics(0).seeds_at(q, qd, None)
 

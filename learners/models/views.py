@@ -174,9 +174,12 @@ class _Captured:
         self.per_seed = [o[:, 0] for o in self.out]  # B = 1: [S, ...] views of every output
 
     def load_one(self, q: list[float], qd: list[float], qdd: list[float] | None, zeros: list[float]) -> None:
-        """Write one state (n floats each; qdd None: zero) for every seed of a B = 1 call: one struct
-        write of the consecutive q, qd, qdd blocks of the flat inputs (``zeros``: n zeros)."""
+        """Write one state (n floats each; qdd None: zero; tau zero) for every seed of a B = 1 call:
+        one struct write of the consecutive q, qd, qdd blocks of the flat inputs (``zeros``: n zeros)."""
         s = self.q.shape[0]
+        if not self.zero[1]:  # a batched call left a tau: the forward output is at tau = 0 here
+            self.tau[...] = 0.0
+            self.zero[1] = True
         if qdd is not None:
             self.pack3.pack_into(self.in_mv, 0, *(q * s), *(qd * s), *(qdd * s))
         elif self.zero[0]:
@@ -336,8 +339,8 @@ class WarpDynamics:
 
     def seeds_at(self, q: list[float], qd: list[float], qdd: list[float] | None) -> list[np.ndarray]:
         """Every seed's outputs at one state (n floats each; qdd None: zero) from the captured
-        all-seeds B = 1 call: ``[qdd, H qdd, c, g, tau [S, n], H [S, n, n], T, V [S]]``, views of the
-        call's buffers (valid up to the next evaluation). For an ensemble's controller tick."""
+        all-seeds B = 1 call: ``[qdd (at tau = 0), H qdd, c, g, tau [S, n], H [S, n, n], T, V [S]]``,
+        views of the call's buffers (valid up to the next evaluation). For an ensemble's tick."""
         if self.single:
             raise ValueError("seeds_at evaluates every seed: use model.dynamics()")
         c = self._captured[1]
