@@ -298,8 +298,8 @@ def _ensemble(model, arrays: dict, system_name: str, meta: dict | None, args) ->
     on it); the per-state statistics to ``--ensemble-npz``."""
     import sim
     from experiments.model_prediction import UNIFORM_QDD_LIMITS
-    from learners.ensemble import ensemble_stats, evaluate_ensemble
-    from learners.metrics import PASSIVE_VAR_FLOOR, floored_variance, seed_predictions
+    from learners.ensemble import calibrate_sets, ensemble_stats
+    from learners.metrics import PASSIVE_VAR_FLOOR, seed_predictions
     from sim import generators
     from sim.outputs import atomic_write
 
@@ -309,22 +309,14 @@ def _ensemble(model, arrays: dict, system_name: str, meta: dict | None, args) ->
         system, qdd_limits = sim.load_system(system_name), meta.get("ranges", {}).get("qdd_abs_max")
     floor = 0.0 if all(system.actuated) else PASSIVE_VAR_FLOOR
     far = generators.uniform(system, BEYOND_SAMPLES, seed=1, qdd_limits=qdd_limits, beyond=args.beyond).arrays
-    both = {k: np.concatenate([arrays[k], far[k]]) for k in ("q", "qd", "qdd", "tau")}
-    pred = {"in_domain": seed_predictions(model, arrays), "beyond": seed_predictions(model, far)}
-    pred["mixed"] = {
-        k: np.concatenate([pred["in_domain"][k], pred["beyond"][k]], axis=1) for k in pred["beyond"]
-    }
-    sets = {"in_domain": arrays, "beyond": far, "mixed": both}
+    keys = ("q", "qd", "qdd", "tau")
+    sets = {"in_domain": {k: arrays[k] for k in keys}, "beyond": {k: far[k] for k in keys}}
+    pred = seed_predictions(model, arrays)
     res: dict = {"beyond_factor": args.beyond}
-    for quantity in ENSEMBLE_QUANTITIES:  # the inverse model's torque and the forward model's acceleration
-        scale = floored_variance(np.asarray(arrays[quantity], dtype=np.float64), floor)  # the domain's unit
-        res[quantity] = {
-            name: evaluate_ensemble(
-                model, data, quantity, floor, pred=pred[name], scale=None if name == "in_domain" else scale
-            )
-            for name, data in sets.items()
-        }
-    pred = pred["in_domain"]
+    # the inverse model's torque and the forward model's acceleration, in the evaluated set's unit
+    res |= calibrate_sets(
+        model, sets, {"mixed": ("in_domain", "beyond")}, ENSEMBLE_QUANTITIES, floor, {"in_domain": pred}
+    )
     if args.ensemble_npz:
         stats = ensemble_stats(pred)
         with atomic_write(args.ensemble_npz) as f:

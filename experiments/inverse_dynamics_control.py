@@ -47,7 +47,7 @@ import numpy as np
 from experiments.control_training import fit_sysid, train_delan, train_ffnn
 from experiments.progress import Report, Steps, no_report
 from hil_emulator.controllers import CosineReference
-from learners.ensemble import EnsembleDynamics, evaluate_ensemble, uncertainty_threshold
+from learners.ensemble import EnsembleDynamics, calibrate_sets, uncertainty_threshold
 from learners.metrics import PASSIVE_VAR_FLOOR, tau_nmse
 from sim.outputs import write_text_atomic
 
@@ -208,24 +208,19 @@ def calibration_by_scale(
     evaluate_ensemble`: AUROC of the spread for the top-10 % errors, Spearman) on the 1x test split
     (in domain), on a recording of the test reference at each higher scale (out of domain: the
     paper's velocity extrapolation) and on the 1x split mixed with it, all in the 1x split's unit."""
-    from learners.metrics import floored_variance
-
-    far = {}
+    sets = {"1x": test_1x}
     for scale in preset.scales:
         if scale != 1.0:
             path = out / "data" / f"wam4_{violation}_test_{scale:g}x.mcap"
-            rec, _ = collect(system, plant, preset, path, violation, seed=1, kind="test", scale=scale)
-            far[f"{scale:g}x"] = rec
-    unit = floored_variance(np.asarray(test_1x["tau"], dtype=np.float64), 0.0)  # fully actuated
+            sets[f"{scale:g}x"], _ = collect(
+                system, plant, preset, path, violation, seed=1, kind="test", scale=scale
+            )
+    mixed = {f"1x+{k}": ("1x", k) for k in sets if k != "1x"}
     keep = ("samples", "auroc", "spearman", "mean_spread", "mean_error", "ensemble_error")
     res: dict = {}
-    for name, model in stacks.items():
-        sets = {"1x": test_1x} | far
-        sets |= {f"1x+{k}": {c: np.concatenate([test_1x[c], v[c]]) for c in test_1x} for k, v in far.items()}
-        res[name] = {
-            k: {m: v for m, v in evaluate_ensemble(model, d, "tau", scale=unit).items() if m in keep}
-            for k, d in sets.items()
-        }
+    for name, model in stacks.items():  # the WAM is fully actuated: no variance floor
+        cal = calibrate_sets(model, sets, mixed)["tau"]
+        res[name] = {k: {m: v for m, v in c.items() if m in keep} for k, c in cal.items()}
     return res
 
 

@@ -118,6 +118,32 @@ def evaluate_ensemble(
     }
 
 
+def calibrate_sets(
+    model: StackedModel,
+    sets: dict[str, dict[str, np.ndarray]],
+    mixed: dict[str, tuple[str, str]],
+    quantities: tuple[str, ...] = ("tau",),
+    rel_floor: float = 0.0,
+    pred: dict[str, dict] | None = None,
+) -> dict[str, dict[str, dict]]:
+    """``{quantity: {set: evaluate_ensemble(...)}}`` on each named set (the first is the domain:
+    every set is normalised by its floored target variance, so all are in one unit) and on each
+    ``mixed[name] = (a, b)``, sets a and b together; the seeds' predictions once per set (``pred``:
+    those the caller has already, by set name)."""
+    pred = dict(pred or {})
+    pred |= {k: seed_predictions(model, d) for k, d in sets.items() if k not in pred}
+    data = dict(sets)
+    for name, (a, b) in mixed.items():
+        data[name] = {k: np.concatenate([sets[a][k], sets[b][k]]) for k in sets[a] if k in sets[b]}
+        pred[name] = {k: np.concatenate([pred[a][k], pred[b][k]], axis=1) for k in pred[a]}
+    domain = next(iter(sets.values()))
+    out = {}
+    for q in quantities:
+        unit = floored_variance(np.asarray(domain[q], dtype=np.float64), rel_floor)
+        out[q] = {k: evaluate_ensemble(model, data[k], q, rel_floor, pred=pred[k], scale=unit) for k in data}
+    return out
+
+
 def ensemble_rollout(
     model: StackedModel, q0, qd0, tau, dt: float, substeps: int = 1, p0=None
 ) -> dict[str, np.ndarray]:
