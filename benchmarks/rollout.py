@@ -179,7 +179,7 @@ class WarpImpl(Impl):
         parts = np.array_split(np.arange(q0.shape[1]), min(self.cores, q0.shape[1]))
         out: list[Any] = [None] * len(parts)
         for model, idx in zip(self.models, parts, strict=False):
-            prepare_rollout(model, len(idx), tau.shape[2], DT)  # captured from the main thread
+            prepare_rollout(model, len(idx), tau.shape[2], DT)  # recorded before the timed threads
 
         def work(i: int) -> None:
             idx = parts[i]

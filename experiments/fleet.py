@@ -35,6 +35,7 @@ from hil_emulator.hardware import default_hardware
 from hil_emulator.loop import initial_state
 from hil_emulator.models import checkpoint_seeds
 from sim import load_system
+from sim.rigid_body import energy
 
 SUCCESS_RERUNS = 2  # successful ones
 WORST_TRACES = 4  # episodes drawn in the traces figure
@@ -53,15 +54,18 @@ def _tracking(result, e: int, reference) -> dict:
 
 
 def _energy_error(system, plants, result) -> np.ndarray:
-    """Final pendulum energy minus the upright energy (J), per episode, on its own plant."""
-    out = np.full(result.episodes, math.nan)
-    up = np.array([[0.0, math.pi]])
-    for e, p in enumerate(plants):
-        q, qd, _ = result.trace(e)
-        t, v = p.energy(q[-1:], qd[-1:])
-        _, v_up = p.energy(up, np.zeros((1, 2)))
-        out[e] = float(t[0] + v[0] - v_up[0])
-    return out
+    """Final pendulum energy minus the upright energy (J), per episode, on its own plant (rigid-body
+    models of one tree: one batched evaluation of every episode's final and upright state)."""
+    tree = plants[0].tree
+    if any(p.tree is not tree for p in plants):
+        raise HilConfigError("the fleet's plants must share one kinematic tree")
+    last = [result.trace(e) for e in range(result.episodes)]
+    q = np.array([x[0][-1] for x in last] + [[0.0, math.pi]] * len(plants))
+    qd = np.array([x[1][-1] for x in last] + [[0.0, 0.0]] * len(plants))
+    theta = np.stack([p.theta for p in plants] * 2)
+    t, v = energy(tree, theta, q, qd)
+    e = len(plants)
+    return t[:e] + v[:e] - v[e:]
 
 
 def _rows(campaign: Campaign, eps, result, metrics, energy_err, labels) -> list[dict]:

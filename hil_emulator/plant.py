@@ -9,8 +9,8 @@ Per substep of length ``h = T / substeps`` (actuator command ``u_eff`` held over
 
 ``forward`` is the plant model. A robot's own rigid-body dynamics (:class:`sim.rigid_body.RigidBodyModel`,
 :func:`sim.rigid_body.rigid_body_model`) is integrated through its single-state path: the RK4 step, the
-forward dynamics and H^-1 that the friction needs are replays of captured float64 Warp graphs
-(:meth:`sim.rigid_body.RigidBodyModel.single_state`, 10-15 us per RK4 step), which is what makes the
+forward dynamics and H^-1 that the friction needs are direct replays of recorded float64 Warp
+launches (:meth:`sim.rigid_body.RigidBodyModel.single_state`, ~8-10 us per RK4 step), which is what makes the
 emulator run far faster than real time. Any other DynamicsModel (Newton's, a learned model) is
 integrated by ``sim.integrate.rk4_step`` on ``[1, n]`` batches (the model's own speed).
 """

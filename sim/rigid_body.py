@@ -11,9 +11,9 @@ H including the armature, D the viscous damping. The computations are the float6
 :mod:`warp_kernels.tree_dynamics` (Featherstone's RNEA in body coordinates, H by RNEA columns,
 Cholesky solves, RK4), one thread per state: batched over ``[B, n]`` numpy arrays here
 (:func:`inverse_dynamics`, :func:`forward_dynamics`, :func:`terms`, :func:`energy`, :func:`regressor`;
-theta ``[P]`` shared or ``[B, P]`` one set per state), and for one state through captured Warp graphs
-(:meth:`RigidBodyModel.single_state`: what the emulator's plant integrates; one RK4 step of the
-4-DoF WAM ~15 us, of the 2-DoF robots ~10 us, on the 2-core CI machine).
+theta ``[P]`` shared or ``[B, P]`` one set per state), and for one state through recorded Warp
+launches replayed directly (:meth:`RigidBodyModel.single_state`: what the emulator's plant integrates;
+one RK4 step ~8-10 us for the 2-DoF robots and the 4-DoF WAM on the 2-core CI machine).
 
 :class:`RigidBodyModel` is the :class:`sim.protocol.DynamicsModel` of a tree and one parameter vector;
 :func:`rigid_body_model` builds it for a system ``sim.load_system`` returns. Validated against Newton
@@ -154,8 +154,8 @@ class RigidBodyModel:
     """The :class:`sim.protocol.DynamicsModel` of a kinematic tree with parameters ``theta [P]``
     (numpy ``[B, n]`` in and out, float64): ``tau = H qdd + c + g + D qd``.
 
-    Up to ``SMALL_BATCH`` states (a controller's few per tick) every method replays captured Warp
-    graphs state by state on buffers of the calling thread (so a model may be shared between
+    Up to ``SMALL_BATCH`` states (a controller's few per tick) every method replays recorded Warp
+    launches state by state on buffers of the calling thread (so a model may be shared between
     threads; a batched launch costs tens of us of argument packing and allocation); more run one batched
     launch. :meth:`single_state` gives a plant its own evaluator.
     """
@@ -174,7 +174,7 @@ class RigidBodyModel:
         object.__setattr__(self, "theta", theta)
 
     def __reduce__(self):
-        """Pickled as (tree, theta): the Warp buffers and graphs are rebuilt where it is loaded."""
+        """Pickled as (tree, theta): the Warp buffers and recorded launches are rebuilt where it is loaded."""
         return (RigidBodyModel, (self.tree, self.theta))
 
     @property

@@ -87,6 +87,22 @@ def test_fleet_episode_equals_single_episode_energy(system_name):
         assert single.controller_calls == result.controller_calls[e]
 
 
+def test_fleet_energy_error_is_each_episodes_own_plant():
+    """The report's final energy error (one batched evaluation of every episode's final and upright
+    state, each with its randomised parameters) equals each plant's own energy, episode by episode."""
+    from experiments.fleet import _energy_error
+
+    system, _, built, _, result = _fleet("furuta", "energy", _campaign(), 3, SHORT_S)
+    plants = [b[1] for b in built]
+    got = _energy_error(system, plants, result)
+    for e, plant in enumerate(plants):
+        q, qd, _ = result.trace(e)
+        t, v = plant.energy(q[-1:], qd[-1:])
+        _, v_up = plant.energy(np.array([[0.0, math.pi]]), np.zeros((1, 2)))
+        assert got[e] == pytest.approx(t[0] + v[0] - v_up[0], rel=1e-12, abs=1e-12)
+    assert len(set(got.tolist())) == len(plants)  # the episodes' parameters differ
+
+
 FAULTS = (
     FaultSpec(Fault("sensor", "stuck", start_s=0.1, duration_s=0.05, joint=1), 1.0, (0.05, 0.2)),
     FaultSpec(Fault("sensor", "garbage", start_s=0.2, duration_s=0.02, joint=0, value=0.3), 0.7),

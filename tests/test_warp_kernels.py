@@ -290,15 +290,15 @@ def test_repeated_rollouts_on_one_model_are_independent() -> None:
 
 
 def test_rollouts_from_worker_threads_equal_the_main_thread() -> None:
-    """One model per thread, steps prepared (captured) from the main thread or not at all: the
-    threads' concurrent rollouts equal the main thread's."""
+    """One model per thread, steps prepared (recorded) from the main thread or recorded in the
+    worker: the threads' concurrent rollouts equal the main thread's."""
     import threading
 
     from warp_kernels.rollout import prepare_rollout
 
     inputs = [_traj_inputs(2, 3, 8, 2, seed=k) for k in range(2)]
     models = [_pair(_spec(2, "softplus"), "lagrangian")[1] for _ in range(4)]
-    prepare_rollout(models[0], 3, 8, 0.01)  # captured; the others build their steps uncaptured in a worker
+    prepare_rollout(models[0], 3, 8, 0.01)  # recorded here; the others record their steps in a worker
     want = [
         _T(rollout(_pair(_spec(2, "softplus"), "lagrangian")[1], *(_W(t) for t in x), 0.01)[0])
         for x in inputs

@@ -5,7 +5,7 @@ of ``wp.array``s; no kernels here)."""
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -95,7 +95,7 @@ class ControlCall:
     h: wp.array
     t: wp.array
     v: wp.array
-    graph: Any
+    replay: Callable[[], Any]  # the captured launches (replay.DirectReplay on the CPU, else a graph's)
     inputs: wp.array  # [4, S, B, n]: q, qd, qdd, tau
     out_buffer: wp.array  # [5 SBn + SBn^2 + 2 SB]: qdd_out, hqdd, c, g, tau_out, h, t, v (flattened)
 
@@ -105,7 +105,7 @@ class ControlCall:
         return [self.qdd_out, self.hqdd, self.c, self.g, self.tau_out, self.h, self.t, self.v]
 
     def run(self) -> None:
-        wp.capture_launch(self.graph)
+        self.replay()
 
 
 @dataclass
@@ -128,11 +128,13 @@ class RecordedCall:
 
 def one_buffer(shapes: Sequence[tuple[int, ...]], dtype: Any, device: Any) -> tuple[wp.array, list[wp.array]]:
     """A zeroed 1-D buffer and contiguous arrays of these shapes laid one after the other in it
-    (views: no copy; keep the buffer as long as the views)."""
+    (views: no copy; each view holds the buffer)."""
     buffer = wp.zeros(sum(math.prod(x) for x in shapes), dtype=dtype, device=device)
     views, offset = [], 0
     for shape in shapes:
         ptr = buffer.ptr + offset * buffer.strides[0]
-        views.append(wp.array(ptr=ptr, shape=shape, dtype=dtype, device=device))
+        view = wp.array(ptr=ptr, shape=shape, dtype=dtype, device=device)
+        view.keep_alive = buffer
+        views.append(view)
         offset += math.prod(shape)
     return buffer, views

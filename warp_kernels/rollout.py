@@ -15,11 +15,13 @@ stored trajectory (checkpointing at step boundaries) and runs the hand-written a
 reverse: reverse mode over the forward-mode Jacobians of the network, i.e. exact second derivatives.
 After ``rollout(..., tape=True)`` it reuses the stage passes that rollout kept instead.
 
-Speed on the CPU: the launches of one (sub)step, or of its adjoint, are captured once into a Warp
-graph per model and shape (``model.graph_cache``) and replayed, which skips Warp's per-launch Python
-argument packing (~0.3 us per kernel argument; ~150 us per RK4 step otherwise). Capture happens
-only from the main thread, because Warp's CPU capture is process-wide; ``prepare_rollout`` builds
-a model's step there before worker threads roll out (one model per thread).
+Speed on the CPU: the launches of one forward (sub)step are recorded once per model and shape
+(``model.graph_cache``) and replayed directly (:class:`warp_kernels.replay.DirectReplay`: each
+kernel's entry point on its argument block, packed once), which skips Warp's per-launch Python
+argument packing (~0.3 us per kernel argument; ~150 us per RK4 step otherwise) and the cost of
+Warp's own graph replay; any thread may record its own. The adjoint steps (which also clear
+buffers) are captured into Warp graphs instead, from the main thread only, because Warp's CPU
+capture is process-wide. ``prepare_rollout`` builds a model's step ahead of its first rollout.
 """
 
 from __future__ import annotations
@@ -84,17 +86,19 @@ class _Stepper:
         self.adj_kx, self.adj_kv = [z() for _ in range(4)], [z() for _ in range(4)]
         self.adj_sx, self.adj_sv = z(), z()
 
+    def _copy(self, x: wp.array, out: wp.array) -> None:
+        self.m._launch("copy_kernel", self.dim, [x, out])  # a launch: recordable for direct replay
+
     def _axpy(self, x: wp.array, k: wp.array, h: float, out: wp.array) -> None:
-        wp.launch(self.m._k("axpy_kernel"), dim=self.dim, inputs=[x, k, h, out], device=self.m.device)
+        self.m._launch("axpy_kernel", self.dim, [x, k, h, out])
 
     def _axpy_pair(
         self, x: wp.array, kx: wp.array, v: wp.array, kv: wp.array, h: float, *out: wp.array
     ) -> None:
-        args = [x, kx, v, kv, h, *out]
-        wp.launch(self.m._k("axpy_pair_kernel"), dim=self.dim, inputs=args, device=self.m.device)
+        self.m._launch("axpy_pair_kernel", self.dim, [x, kx, v, kv, h, *out])
 
     def _acc(self, x: wp.array, h: float, y: wp.array) -> None:
-        wp.launch(self.m._k("accumulate_kernel"), dim=self.dim, inputs=[x, h, y], device=self.m.device)
+        self.m._launch("accumulate_kernel", self.dim, [x, h, y])
 
     def step(
         self,
@@ -113,28 +117,28 @@ class _Stepper:
         m, st = self.m, self.stages
         sl = tuple(self.slot0 + i for i in range(4)) if keep else (0, 0, 0, 0)
         if self.method == "rk4":
-            wp.copy(st[0].x, x)
-            wp.copy(st[0].v, v)
+            self._copy(x, st[0].x)
+            self._copy(v, st[0].v)
             for i, c in enumerate((0.5 * h, 0.5 * h, h)):
                 m.deriv(st[i].x, st[i].v, u, st[i].kx, st[i].kv, slot=sl[i], keep=keep)
                 self._axpy_pair(x, st[i].kx, v, st[i].kv, c, st[i + 1].x, st[i + 1].v)
             m.deriv(st[3].x, st[3].v, u, st[3].kx, st[3].kv, slot=sl[3], keep=keep)
             args = [x, *(g.kx for g in st), v, *(g.kv for g in st), h, x_out, v_out]
-            wp.launch(m._k("rk4_combine_pair_kernel"), dim=self.dim, inputs=args, device=m.device)
+            m._launch("rk4_combine_pair_kernel", self.dim, args)
         elif self.method == "euler":
-            wp.copy(st[0].x, x)
-            wp.copy(st[0].v, v)
+            self._copy(x, st[0].x)
+            self._copy(v, st[0].v)
             m.deriv(x, v, u, st[0].kx, st[0].kv, slot=sl[0], keep=keep)
             self._axpy_pair(x, st[0].kx, v, st[0].kv, h, x_out, v_out)
         else:  # symplectic Euler: v first, then x with the new v
-            wp.copy(st[0].x, x)
-            wp.copy(st[0].v, v)
+            self._copy(x, st[0].x)
+            self._copy(v, st[0].v)
             m.deriv(x, v, u, st[0].kx, st[0].kv, slot=sl[0], keep=keep)
             self._axpy(v, st[0].kv, h, st[1].v)
-            wp.copy(st[1].x, x)
+            self._copy(x, st[1].x)
             m.deriv(x, st[1].v, u, st[1].kx, st[1].kv, slot=sl[1], keep=keep)
             self._axpy(x, st[1].kx, h, x_out)
-            wp.copy(v_out, st[1].v)
+            self._copy(st[1].v, v_out)
 
     def step_vjp(self, u: wp.array, h: float, adj_x: wp.array, adj_v: wp.array, adj_u: wp.array) -> None:
         """Adjoint of the last ``step``: (adj_x, adj_v) hold the adjoint of its output on entry and
@@ -208,10 +212,9 @@ def rollout(
 def prepare_rollout(
     model: StructuredModel, n_states: int, steps: int, dt: float, substeps: int = 1, method: str = "rk4"
 ) -> None:
-    """Build (on the CPU: capture) now the step graph that ``rollout`` of B = n_states states and
-    T = steps uses. Graphs are captured from the main thread only (Warp's CPU capture is
-    process-wide, so no other thread may issue Warp work meanwhile): call this there before
-    rolling out from worker threads (one model per thread), which then replay it."""
+    """Build (on the CPU: record) now the step that ``rollout`` of B = n_states states and T = steps
+    uses, so that the first rollout does not pay for it (any thread may build or replay it; one model
+    per thread)."""
     if method not in METHODS:
         raise KernelShapeError(f"method must be one of {METHODS}, got {method!r}")
     key = (n_states, steps, method, dt, substeps)
@@ -233,9 +236,10 @@ def _cached(model: StructuredModel, key: tuple[Any, ...], make: Callable[[], Any
 class _StepGraph:
     """One trajectory step on fixed buffers with the step index t held on the device: it reads its
     torque from tau[:, :, t], runs the sub-steps in place on (x, v), stores xs[:, :, t + 1] and
-    increments t. On the CPU captured once (from the main thread) into a Warp graph, so a rollout
-    is T replays, each running every launch natively (~10 launches of an RK4 step without Warp's
-    Python argument packing, ~0.3 us per kernel argument). One per (model, B, T, method, dt,
+    increments t. On the CPU its launches are recorded once and replayed directly
+    (:class:`warp_kernels.replay.DirectReplay`, from any thread), so a rollout is T replays, each
+    calling every kernel natively (~10-20 launches of an RK4 step without Warp's Python argument
+    packing, ~0.3 us per kernel argument, or its graph replay's). One per (model, B, T, method, dt,
     substeps) in ``model.graph_cache`` (at most GRAPH_CACHE_SIZE), so a model is not thread-safe."""
 
     def __init__(self, model: StructuredModel, b: int, t_steps: int, method: str, dt: float, substeps: int):
@@ -249,19 +253,15 @@ class _StepGraph:
         self.x, self.v, self.u, self.tau = z(), z(), z(), z(t_steps)
         self.xs, self.vs = z(t_steps + 1), z(t_steps + 1)
         self.t = wp.zeros(1, dtype=wp.int32, device=model.device)
-        self.graph = None
-        if _may_capture(model):
-            model.reserve(b)
-            self.graph = capture_graph(model.device, self._step)
+        self.replay = _direct(model, self._step)
 
     def _step(self) -> None:
         st, m = self.stepper, self.stepper.m
-        wp.launch(m._k("load_step_kernel"), dim=st.dim, inputs=[self.tau, self.t, self.u], device=m.device)
+        m._launch("load_step_kernel", st.dim, [self.tau, self.t, self.u])
         for _ in range(self.substeps):
             st.step(self.x, self.v, self.u, self.h, self.x, self.v, keep=False)
-        args = [self.x, self.v, self.t, self.xs, self.vs]
-        wp.launch(m._k("store_step_kernel"), dim=st.dim, inputs=args, device=m.device)
-        wp.launch(m._k("count_step_kernel"), dim=1, inputs=[self.t], device=m.device)
+        m._launch("store_step_kernel", st.dim, [self.x, self.v, self.t, self.xs, self.vs])
+        m._launch("count_step_kernel", (1,), [self.t])
 
     def run(self, x0: wp.array, v0: wp.array, tau: wp.array) -> tuple[wp.array, wp.array]:
         """The trajectory (new arrays) from (x0, v0) under tau [S, B, T, n]."""
@@ -271,10 +271,7 @@ class _StepGraph:
             wp.copy(traj[:, :, 0], arr)
         self.t.zero_()
         for _ in range(self.t_steps):
-            if self.graph is not None:
-                wp.capture_launch(self.graph)
-            else:
-                self._step()
+            self.replay()
         return wp.clone(self.xs), wp.clone(self.vs)
 
 
@@ -288,6 +285,15 @@ def _trajectory(model: StructuredModel, x0: wp.array, v0: wp.array, steps: int) 
     return xs, vs
 
 
+def _direct(model: StructuredModel, fn: Callable[[], None]) -> Callable[[], Any]:
+    """``fn`` (launches only) as a direct replay on the CPU (run once first: it allocates and fills
+    what its launches need, e.g. constant weights' transposes), else ``fn`` itself."""
+    if not model.device.is_cpu:
+        return fn
+    fn()
+    return model._recorder.record(fn).run
+
+
 def _may_capture(model: StructuredModel) -> bool:
     """Capture graphs on the CPU, from the main thread only: Warp's CPU capture is process-wide,
     so Warp work that another thread issued during a capture would be recorded, not run."""
@@ -296,17 +302,15 @@ def _may_capture(model: StructuredModel) -> bool:
 
 class _SubStep:
     """A forward-only sub-step of h seconds in place on the state (x, v) with torque u, all fixed
-    [S, B, n] buffers. On the CPU its launches are captured once into a Warp graph: a replay skips
-    Warp's Python argument packing (~0.3 us per kernel argument per launch, ~150 us per RK4 step).
-    One per (model, B, method, h), kept in ``model.graph_cache`` (so a model is not thread-safe)."""
+    [S, B, n] buffers. On the CPU its launches are recorded once and replayed directly (see
+    _StepGraph): a replay skips Warp's Python argument packing (~0.3 us per kernel argument per
+    launch, ~150 us per RK4 step). One per (model, B, method, h), kept in ``model.graph_cache`` (so
+    a model is not thread-safe)."""
 
     def __init__(self, stepper: _Stepper, h: float) -> None:
         self.stepper, self.h = stepper, h
         self.x, self.v, self.u = stepper.z(), stepper.z(), stepper.z()
-        self.graph = None
-        if _may_capture(stepper.m):
-            stepper.m.reserve(self.x.shape[1])
-            self.graph = capture_graph(stepper.m.device, self._step)
+        self.replay = _direct(stepper.m, self._step)
 
     def load(self, x: wp.array, v: wp.array) -> None:
         wp.copy(self.x, x)
@@ -316,10 +320,7 @@ class _SubStep:
         self.stepper.step(self.x, self.v, self.u, self.h, self.x, self.v, keep=False)
 
     def __call__(self) -> None:
-        if self.graph is not None:
-            wp.capture_launch(self.graph)
-        else:
-            self._step()
+        self.replay()
 
 
 def _advance(sub: _SubStep, xs: wp.array, vs: wp.array, t: int, u: wp.array, substeps: int) -> None:

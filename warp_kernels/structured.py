@@ -10,8 +10,8 @@ the given point and run the hand-written adjoint kernels (no ``wp.Tape``).
 
 from __future__ import annotations
 
-import threading
-from collections.abc import Callable, Mapping, Sequence
+import functools
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
@@ -23,22 +23,12 @@ from warp_kernels import network_kernels as NK
 from warp_kernels import row_kernels as RK
 from warp_kernels.buffers import ControlCall, NetBuffers, RecordedCall, RowWorkspace, Workspace, one_buffer
 from warp_kernels.errors import KernelShapeError
+from warp_kernels.replay import LaunchRecorder, capture_graph
 from warp_kernels.spec import MLPSpec, head_size, net_names, param_shapes
 
 KINDS = ("lagrangian", "hamiltonian")
 _ACT_CODE = {"softplus": NK.ACT_SOFTPLUS, "tanh": NK.ACT_TANH}
 _SCALARS = {np.dtype(np.float32): wp.float32, np.dtype(np.float64): wp.float64}
-
-
-_CAPTURE_LOCK = threading.Lock()  # Warp's CPU graph capture is process-wide: one at a time
-
-
-def capture_graph(device: Any, fn: Callable[[], None]) -> Any:
-    """The Warp graph of the launches and copies ``fn`` issues on ``device`` (recorded, not run;
-    replay with ``wp.capture_launch``). Thread-safe: concurrent captures wait for each other."""
-    with _CAPTURE_LOCK, wp.ScopedCapture(device=device) as capture:
-        fn()
-    return capture.graph
 
 
 def check_array(name: str, arr: Any, shape: tuple[int, ...], scalar: Any) -> None:
@@ -116,6 +106,7 @@ class StructuredModel:
         # Integrator steps of warp_kernels.rollout per (kind of step, B, method, h, ...): fixed
         # buffers and, on the CPU, their captured Warp graphs (so a model is not thread-safe).
         self.graph_cache: dict[tuple[Any, ...], Any] = {}
+        self._recorder = LaunchRecorder()  # recorded_control's direct replay on the CPU
 
     # ------------------------------------------------------------------ plumbing
     def _k(self, name: str) -> wp.Kernel:
@@ -125,7 +116,12 @@ class StructuredModel:
         return K.kernel_for(name, self.scalar)
 
     def _launch(self, name: str, dim: Sequence[int], args: list[Any]) -> None:
-        wp.launch(self._k(name), dim=tuple(dim), inputs=args, device=self.device)
+        self._recorder.launch(self._k(name), tuple(dim), args, self.device)
+
+    def _zero(self, *arrays: wp.array) -> None:
+        self._recorder.forbid("zero_()")
+        for x in arrays:
+            x.zero_()
 
     def recorded(self, what: str, n_states: int = 1) -> RecordedCall:
         """Capture ``forward`` or ``inverse`` on fixed buffers for low-latency repeated calls.
@@ -166,7 +162,11 @@ class StructuredModel:
             model.control(*ins, outs)
 
         call()  # allocates the workspaces outside the capture
-        return ControlCall(*ins, *outs, capture_graph(self.device, call), inputs, buffer)
+        if self.device.is_cpu:  # the kernel's own entry point (replay.DirectReplay): ~8 us less per call
+            replay = model._recorder.record(call).run
+        else:
+            replay = functools.partial(wp.capture_launch, capture_graph(self.device, call))
+        return ControlCall(*ins, *outs, replay, inputs, buffer)
 
     def seed_model(self, seed: int) -> StructuredModel:
         """Seed ``seed`` alone as a one-seed StructuredModel on views of this model's weights and
@@ -181,8 +181,7 @@ class StructuredModel:
         return self._seed_models[seed]
 
     def zero_grads(self) -> None:
-        for g in self.grads.values():
-            g.zero_()
+        self._zero(*self.grads.values())
 
     def workspace(self, n_states: int, slot: int = 0) -> Workspace:
         """The (cached) scratch arrays for B = n_states; ``slot`` selects one of several sets (the
@@ -350,11 +349,14 @@ class StructuredModel:
 
     def _lane_view(self, w: wp.array) -> wp.array:
         """A contiguous [S, ..., in] parameter (a weight [S, out, in] or a bias [S, out]) seen as
-        [S, ..., in / LANES] lane vectors (no copy)."""
+        [S, ..., in / LANES] lane vectors (no copy; the view holds ``w``, so a recorded launch on it
+        outlives this model safely)."""
         *lead, cols = w.shape
         strides = (*w.strides[:-1], NK.LANES * w.strides[-1])
         shape = (*lead, cols // NK.LANES)
-        return wp.array(ptr=w.ptr, dtype=self._vec, shape=shape, strides=strides, device=self.device)
+        view = wp.array(ptr=w.ptr, dtype=self._vec, shape=shape, strides=strides, device=self.device)
+        view.keep_alive = w
+        return view
 
     def _row_control_launch(
         self, q: wp.array, qd: wp.array, qdd: wp.array, tau: wp.array, outs: Sequence[wp.array]
@@ -400,11 +402,9 @@ class StructuredModel:
     def _zero_adjoints(self, ws: Workspace) -> None:
         """Zero the accumulated adjoints (features: both networks add; heads: the dynamics
         adjoints add); the hidden-layer adjoints are overwritten by dense_act_blk_bwd_input_kernel."""
-        ws.adj_x.zero_()
-        ws.adj_jx.zero_()
+        self._zero(ws.adj_x, ws.adj_jx)
         for buf in ws.nets.values():
-            buf.adj_head.zero_()
-            buf.adj_jhead.zero_()
+            self._zero(buf.adj_head, buf.adj_jhead)
 
     def _network_vjp(self, q: wp.array, ws: Workspace, adj_q: wp.array) -> None:
         """Back-propagate the head adjoints in ws through the layers; adj_q += d/dq, grads += d/dW."""
@@ -625,12 +625,12 @@ class StructuredModel:
         self.check_state("tau", tau, b)
         s = self.n_seeds
         if self._row_path(b) and not keep:
-            wp.copy(dx_out, v)  # one state per thread (no lane-block buffers for an adjoint)
+            self._launch("copy_kernel", K.elementwise_dim(s, b), [v, dx_out])  # one state per thread
             rw = self._row_workspace(b)
             self._row_control_launch(x, v, rw.zeros, tau, [dv_out, *rw.outs[1:]])
             return
         if self.kind == "lagrangian" and self.spec.depth == 2 and self.spec.shared_trunk:
-            wp.copy(dx_out, v)  # network and dynamics (on lane vectors) in one launch per block
+            self._launch("copy_kernel", K.elementwise_dim(s, b), [v, dx_out])  # then one launch per block
             ws = self.workspace(b, slot)
             args = self._mlp2_args("trunk", x, ws, keep)
             args += [self.spec.n_chol, v, tau, ws.ld_blk, ws.ch_blk, ws.dyn_blk, dv_out]
@@ -639,7 +639,7 @@ class StructuredModel:
         ws = self.eval_network(x, slot, keep)
         lz, ljz, _, vjz, v_row = self._heads(ws)
         if self.kind == "lagrangian":
-            wp.copy(dx_out, v)
+            self._launch("copy_kernel", K.elementwise_dim(s, b), [v, dx_out])
             args = [lz, ljz, vjz, v_row, self._hyper, v, tau, ws.ld, ws.ch, ws.vec, dv_out]
             self._launch("lag_forward_kernel", (s, b), args)
         else:
@@ -770,10 +770,10 @@ class StructuredModel:
         else:  # tau = pdot - pdot_free: adj_pdot += adj_tau; pdot_free gets -adj_tau
             self._launch("accumulate_kernel", K.elementwise_dim(s, b), [adj_tau, 1.0, adj_a])
             neg = ws.adj_tau
-            neg.zero_()
+            self._zero(neg)
             self._launch("accumulate_kernel", K.elementwise_dim(s, b), [adj_tau, -1.0, neg])
             junk = ws.adj_q
-            junk.zero_()
+            self._zero(junk)
             args = [
                 lz,
                 ljz,

@@ -35,16 +35,14 @@ Python argument packing.
 from __future__ import annotations
 
 import ctypes
-import functools
 import math
-import threading
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import numpy as np
 import warp as wp
 
 from warp_kernels.errors import KernelShapeError
-from warp_kernels.structured import capture_graph
+from warp_kernels.replay import DirectReplay, LaunchRecorder
 
 # forward only; Warp's default CPU flags (the network modules' aggressive inlining runs no faster here and
 # compiles slower)
@@ -614,6 +612,7 @@ class TreeDynamics:
         self.n_params = PARAMS_PER_BODY * nb + 2 * self.n_dof
         self._work: dict[int, TreeWork] = {}
         self._no_minv = wp.zeros((1, 1, 1), dtype=wp.float64, device="cpu")
+        self._recorder = LaunchRecorder()
 
     def params(self, theta) -> wp.array:
         """``theta`` (numpy ``[P]`` or ``[M, P]``) as the ``[M, P]`` float64 array the methods take."""
@@ -656,7 +655,12 @@ class TreeDynamics:
         return b
 
     def _launch(self, kernel, b: int, inputs: list, outputs: list) -> None:
-        wp.launch(kernel, dim=b, inputs=inputs, outputs=outputs, device="cpu")
+        self._recorder.launch(kernel, b, inputs, "cpu", outputs)
+
+    def record(self, fn: Callable[[], None]) -> DirectReplay:
+        """The launches ``fn`` issues through this launcher, recorded (not run) for direct replay
+        (:class:`warp_kernels.replay.DirectReplay`; ``fn`` must only launch)."""
+        return self._recorder.record(fn)
 
     def inverse(self, theta, q, qd, qdd, tau_out, work=None) -> None:
         """``tau_out [B, n]`` <- inverse dynamics at ``q, qd, qdd``."""
@@ -701,7 +705,7 @@ class TreeDynamics:
         self._launch(tree_regressor_kernel, b, [self.tree, q, qd, qdd, ws], [A_out])
 
     def single_state(self, theta) -> SingleStateTree:
-        """Fixed B = 1 buffers with captured graphs for parameters ``theta [1, P]`` (see
+        """Fixed B = 1 buffers with recorded launches for parameters ``theta [1, P]`` (see
         :class:`SingleStateTree`)."""
         return SingleStateTree(self, theta)
 
@@ -711,10 +715,10 @@ class SingleStateTree:
     ``[1, n]`` buffers, for fixed parameters ``theta [1, P]`` (read at each call: in-place updates
     are seen).
 
-    On the main thread each launch is captured once into a Warp graph and replayed (no Python
-    argument packing); elsewhere (Warp's CPU capture is process-wide) the launches run plainly on
-    the same buffers. Inputs are sequences of n floats, outputs lists. Holds its own scratch; not
-    thread-safe (one per user).
+    Each call's launch is recorded once and replayed directly (:class:`warp_kernels.replay.DirectReplay`:
+    the kernel's entry point on its argument block, no Python argument packing), on any thread.
+    Inputs are sequences of n floats, outputs lists. Holds its own scratch; not thread-safe (one per
+    user).
     """
 
     def __init__(self, dyn: TreeDynamics, theta: wp.array):
@@ -749,11 +753,8 @@ class SingleStateTree:
             "energy": lambda: dyn.energy(theta, self.q, self.qd, self.T, self.V, ws),
         }
         for call in calls.values():
-            call()  # compiles the module and allocates outside any capture
-        if threading.current_thread() is threading.main_thread():
-            calls = {
-                k: functools.partial(wp.capture_launch, capture_graph("cpu", c)) for k, c in calls.items()
-            }
+            call()  # compiles the module and allocates before the recording
+        calls = {k: dyn.record(c).run for k, c in calls.items()}
         self._inverse, self._forward, self._rk4 = calls["inverse"], calls["forward"], calls["rk4"]
         self._terms, self._energy = calls["terms"], calls["energy"]
 

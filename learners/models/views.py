@@ -235,8 +235,8 @@ class WarpDynamics:
         self.prepare(1)
 
     def prepare(self, *n_states: int) -> None:
-        """Capture the calls for these batch sizes now (B = 1, a controller's, at construction): Warp's
-        CPU graph capture is process-wide, so capture from the main thread before worker threads run."""
+        """Record the calls for these batch sizes now (B = 1, a controller's, at construction; on the
+        CPU the launches are replayed directly, :mod:`warp_kernels.replay`, so any thread may record)."""
         for b in n_states:
             if not 1 <= b <= MAX_CAPTURED_STATES:
                 raise ValueError(f"captured calls take 1..{MAX_CAPTURED_STATES} states, not {b}")
