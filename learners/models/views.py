@@ -355,22 +355,35 @@ class WarpDynamics:
         return list(self._one(q, qd, qdd)[4 * n : 5 * n])
 
     def terms_at(
-        self, q: list[float], qd: list[float], qd_energy: list[float]
-    ) -> tuple[list[tuple[float, ...]], tuple[float, ...], float, float]:
+        self,
+        q: list[float],
+        qd: list[float],
+        qd_energy: list[float],
+        scale: float = 1.0,
+        add: list[float] | None = None,
+    ) -> tuple[list[Sequence[float]], Sequence[float], float, float]:
         """``(H, b = c + g, T(q, qd_energy) = 1/2 qd_e^T H qd_e, V)`` at one state: one kernel call.
         H's rows and b are tuples (slices of the call's one read; plain loops: generator expressions
-        and ``zip`` cost microseconds here)."""
+        and ``zip`` cost microseconds here). ``scale`` and ``add`` (n floats), for a wrapper's torque
+        scale s and friction f (:class:`ActuatedDynamics`), give ``(s H, s b + f, s T, s V)`` in the
+        same pass (lists)."""
         n = self.n_dof
         out = self._one(q, qd, None)
         k = 5 * n
-        h = [out[k + i * n : k + i * n + n] for i in range(n)]
+        if scale == 1.0:
+            h = [out[k + i * n : k + i * n + n] for i in range(n)]
+        else:
+            h = [[scale * x for x in out[k + i * n : k + i * n + n]] for i in range(n)]
         t = 0.0
         for i in range(n):
             row, acc = h[i], 0.0
             for j in range(n):
                 acc += row[j] * qd_energy[j]
             t += qd_energy[i] * acc
-        return h, out[4 * n : k], 0.5 * t, out[-1]
+        if add is None and scale == 1.0:
+            return h, out[4 * n : k], 0.5 * t, out[-1]
+        b = [scale * out[4 * n + i] + (0.0 if add is None else add[i]) for i in range(n)]
+        return h, b, 0.5 * t, scale * out[-1]
 
     def terms_batch(
         self, q: np.ndarray, qd: np.ndarray, qd_energy: np.ndarray
@@ -570,14 +583,11 @@ class ActuatedDynamics:
     def terms_at(
         self, q: list[float], qd: list[float], qd_energy: list[float]
     ) -> tuple[list[list[float]], list[float], float, float]:
-        """``(A = s H, b = s (c + g) + f(qd), s T, s V)`` at one state (white-box actuator); with the
-        black-box one, A and b by the batched path."""
-        if self.g_nets is not None or not hasattr(self.inner, "terms_at"):
+        """``(A = s H, b = s (c + g) + f(qd), s T, s V)`` at one state: the Warp inner model's one call
+        (white-box actuator); with the black-box actuator or another inner model, the batched path."""
+        if self.g_nets is not None or not isinstance(self.inner, WarpDynamics):
             return batched_terms_at(self, q, qd, qd_energy)
-        h, b, t, v = self.inner.terms_at(q, qd, qd_energy)
-        s = self.s
-        a = [[s * x for x in row] for row in h]
-        return a, [s * x + f for x, f in zip(b, self._friction_at(qd), strict=True)], s * t, s * v
+        return self.inner.terms_at(q, qd, qd_energy, self.s, self._friction_at(qd))  # s, f in its one pass
 
     def terms_batch(
         self, q: np.ndarray, qd: np.ndarray, qd_energy: np.ndarray
