@@ -16,7 +16,7 @@ the reference class, or passed explicitly. Bad shapes raise ``sim.errors.ShapeEr
 
 Each thread keeps, per torch model (for as long as that model lives), one ``StructuredModel`` per
 parameter storage (a torch training loop updates its weights in place, so every step finds the
-same one), with its workspaces, captured rollout graphs and gradient buffers: a training step
+same one), with its workspaces, recorded rollout steps and gradient buffers: a training step
 allocates nothing in Warp. A forward pass that autograd will differentiate keeps its network pass
 in the model, and its backward reuses it unless another call of the same batch size ran in between
 (then it recomputes: the values are the same either way).

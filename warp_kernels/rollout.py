@@ -35,7 +35,8 @@ import warp as wp
 
 from warp_kernels import kernels as K
 from warp_kernels.errors import KernelShapeError
-from warp_kernels.structured import StructuredModel, capture_graph, check_array
+from warp_kernels.replay import capture_graph
+from warp_kernels.structured import StructuredModel, check_array
 
 METHODS = ("rk4", "euler", "symplectic_euler")
 TAPE_MAX_BYTES = 2 << 30  # largest network-pass tape rollout(tape=True) keeps (bytes)

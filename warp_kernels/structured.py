@@ -104,9 +104,10 @@ class StructuredModel:
         self._ws: dict[tuple[int, int], Workspace] = {}
         self._seed_models: dict[int, StructuredModel] = {}
         # Integrator steps of warp_kernels.rollout per (kind of step, B, method, h, ...): fixed
-        # buffers and, on the CPU, their captured Warp graphs (so a model is not thread-safe).
+        # buffers and, on the CPU, their recorded launches or Warp graphs (so a model is not
+        # thread-safe).
         self.graph_cache: dict[tuple[Any, ...], Any] = {}
-        self._recorder = LaunchRecorder()  # recorded_control's direct replay on the CPU
+        self._recorder = LaunchRecorder()  # every launch goes through it: recordable for direct replay
 
     # ------------------------------------------------------------------ plumbing
     def _k(self, name: str) -> wp.Kernel:
@@ -162,7 +163,7 @@ class StructuredModel:
             model.control(*ins, outs)
 
         call()  # allocates the workspaces outside the capture
-        if self.device.is_cpu:  # the kernel's own entry point (replay.DirectReplay): ~8 us less per call
+        if self.device.is_cpu:  # the kernel's own entry point (replay.DirectReplay): ~2 us less than a graph
             replay = model._recorder.record(call).run
         else:
             replay = functools.partial(wp.capture_launch, capture_graph(self.device, call))

@@ -28,8 +28,8 @@ H with the composite rigid body algorithm (CRBA), and solves
 stages of ``sim.integrate.rk4_step``). Energy: T from the body twists plus ``1/2 a qd^2`` of the
 armature, ``V = -sum_i g . (m_i p_i + R_i h_i)``. Scratch per state lives in a :class:`TreeWork`.
 :class:`TreeDynamics` is the launcher; :meth:`TreeDynamics.single_state` gives fixed B = 1 buffers
-whose launches are captured into Warp graphs on the CPU (from the main thread) and replayed without
-Python argument packing.
+whose launches are recorded once and replayed directly (:mod:`warp_kernels.replay`, on any thread)
+without Python argument packing.
 """
 
 from __future__ import annotations
