@@ -364,16 +364,14 @@ class WarpDynamics:
     ) -> tuple[list[Sequence[float]], Sequence[float], float, float]:
         """``(H, b = c + g, T(q, qd_energy) = 1/2 qd_e^T H qd_e, V)`` at one state: one kernel call.
         H's rows and b are tuples (slices of the call's one read; plain loops: generator expressions
-        and ``zip`` cost microseconds here). ``scale`` and ``add`` (n floats), for a wrapper's torque
-        scale s and friction f (:class:`ActuatedDynamics`), give ``(s H, s b + f, s T, s V)`` in the
-        same pass (lists)."""
+        and ``zip`` cost microseconds here); with a wrapper's torque scale and friction (``scale`` s,
+        ``add`` f: :class:`ActuatedDynamics`) ``(s H, s b + f, s T, s V)`` in the same pass (lists)."""
         n = self.n_dof
         out = self._one(q, qd, None)
         k = 5 * n
-        if scale == 1.0:
-            h = [out[k + i * n : k + i * n + n] for i in range(n)]
-        else:
-            h = [[scale * x for x in out[k + i * n : k + i * n + n]] for i in range(n)]
+        h = [out[k + i * n : k + i * n + n] for i in range(n)]
+        if scale != 1.0:
+            h = [[scale * x for x in row] for row in h]
         t = 0.0
         for i in range(n):
             row, acc = h[i], 0.0
