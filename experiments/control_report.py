@@ -155,8 +155,9 @@ def energy_report(metrics: dict) -> str:
     lines += [
         "## Controller latency",
         "",
-        "Swing-up controller step with the DeLaN model (numpy forward-mode evaluation of the trained "
-        "weights; one batched inverse + one energy call per step), 2000 steps:",
+        "Swing-up controller step with the DeLaN model (one float64 Warp single-state call per step: "
+        "the affine inverse and the energy at one state, the learned friction and torque scale "
+        "around it), 2000 steps:",
         "",
         "| system | model | wall p50 (µs) | wall p99 (µs) | CPU p50 (µs) | CPU p99 (µs) |",
         "|---|---|---|---|---|---|",
