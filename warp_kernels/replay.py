@@ -53,15 +53,14 @@ def _direct_call(launch: Any) -> Callable[[], Any]:
 
 class DirectReplay:
     """Recorded launches (``wp.launch(..., record_cmd=True)``), run in order by ``run()`` (see the
-    module docstring; one launch: ``run`` is that launch's call itself). ``run`` keeps the launches,
-    and with them their arrays, alive. Thread-safe as far as the kernels' buffers are: no process-wide capture
+    module docstring; one launch: ``run`` is that launch's call itself). Each call holds its launch,
+    and with it its arrays. Thread-safe as far as the kernels' buffers are: no process-wide capture
     state is involved."""
 
     def __init__(self, launches: Sequence[Any]):
         if not launches:
             raise KernelShapeError("nothing to replay: the recorded function launched no kernel")
-        self.launches = list(launches)
-        self._calls = [_direct_call(x) for x in self.launches]
+        self._calls = [_direct_call(x) for x in launches]
         self.run: Callable[[], Any] = self._calls[0] if len(self._calls) == 1 else self._run_all
 
     def _run_all(self) -> None:
