@@ -4,14 +4,19 @@
 
 Workload (issue 3): structured DeLaN, shared trunk, depth 2, softplus, float32, no sin/cos
 features, n in {2, 4}, width in {64, 128}, S*B in {1, 64, 1024, 4096, 16384} (S = 1 seed x B
-states), T = 100 RK4 steps of dt = 2 ms with zero-order-hold torque. Every implementation evaluates
-the same maths (forward-mode Jacobian of the MLP, Cholesky-factor mass matrix, c, g, solve) on the
-same weights; a short rollout is checked against Warp before timing. Figure of merit: state-steps
-per second = S*B*T / wall time. The training step is one multi-step loss (T = 10, S*B = 1024)
-plus its gradient w.r.t. all weights (numpy has none). Each core count c runs in its own process
-pinned to cores 0..c-1 (``os.sched_setaffinity``) with c framework threads (Warp: the batch split
-over c Python threads). ``--quick``: n = 2, width 64, batch 1024 and 4096, one core. The JSON has
-"rows" and "train" (the issue's contract) plus "latency" (Warp single-state forward/inverse, us).
+states), T = 100 RK4 steps (fewer above S*B = 1024) of dt = 2 ms with zero-order-hold torque. Every
+implementation evaluates the same maths (forward-mode Jacobian of the MLP, Cholesky-factor mass
+matrix, c, g, solve) on the same weights; a short rollout is checked against Warp before timing.
+Figure of merit: state-steps per second = S*B*T / wall time. The training step is one multi-step
+loss (T = 10, S*B = 1024) plus its gradient w.r.t. all weights (numpy has none). Each core count c
+runs in its own process pinned to cores 0..c-1 (``os.sched_setaffinity``) with c framework threads
+(Warp: the batch split over c Python threads). ``--quick``: n = 2, width 64, batch 1024, 4096 and
+16384, one core. The JSON has "rows" and "train" (the issue's contract), "latency" (Warp
+single-state forward/inverse, us) and "bound": this machine's float32 GEMM rate on the run's cores
+(torch, 1024 x 1024, GFLOP/s) and, per Warp row, the fraction of that FLOP bound it reaches
+(:func:`dense_flops_per_state_step`: the network layers' multiply-adds, the part a GEMM rate bounds,
+at 2 FLOP each). Steps per rollout: :func:`_steps` (the same state-steps per sample at every
+S*B >= 1024).
 JAX comes with ``pip install -c constraints.txt -e '.[dev,bench]'``. Before timing, every peer's
 package must be at its ``constraints.txt`` version (``benchmarks.environment``; ``--any-versions``
 times whatever is installed); the JSON records the versions and the CPU model.
@@ -36,6 +41,32 @@ DT = 0.002
 DEPTH = 2
 ALPHA, EPS = 1.0, 0.01
 AGREE_RTOL = 2e-3  # float32 implementations must agree with Warp to this (relative to max |x|)
+
+
+def dense_flops_per_state_step(n: int, width: int, depth: int = DEPTH) -> int:
+    """FLOPs of the network layers in one RK4 state-step: 4 stages, each the trunk's dense layers
+    (features n -> width, depth - 1 hidden width -> width, head width -> n + n (n - 1) / 2 + 1 rows
+    of L and V) evaluated for the value and its n forward-mode tangents, 2 FLOP per multiply-add.
+    The activations and the dynamics are left out (n = 2, width 64: 107,520 of ~108k)."""
+    heads = n + n * (n - 1) // 2 + 1
+    macs = n * width + (depth - 1) * width * width + width * heads
+    return 4 * 2 * macs * (1 + n)
+
+
+def gemm_gflops(cores: int = 1, size: int = 1024, min_s: float = 1.0) -> float:
+    """Best float32 GEMM rate of torch on ``cores`` threads (GFLOP/s, all threads together): the
+    machine's attainable FLOP rate for dense layers, the bound the Warp figure is set against."""
+    import torch
+
+    torch.set_num_threads(cores)
+    a, b = torch.randn(size, size), torch.randn(size, size)
+    torch.mm(a, b)
+    best, t_end = float("inf"), time.perf_counter() + min_s
+    while time.perf_counter() < t_end:
+        t0 = time.perf_counter()
+        torch.mm(a, b)
+        best = min(best, time.perf_counter() - t0)
+    return 2.0 * size**3 / best / 1e9
 
 
 def _pin(cores: int) -> None:
@@ -372,6 +403,15 @@ def _make_impls(names: list[str], notes: list[str], cores: int = 1) -> list[Impl
     return impls
 
 
+def _steps(batch: int) -> int:
+    """Steps per timed rollout: T = 100 up to S*B = 1024, then S*B*T = 102,400 state-steps (T = 25 at
+    4096, 6 at 16384). The same work per sample at every large batch: on a VM whose load comes in
+    bursts, the best of a few short samples is faster than the best of as many long ones (measured:
+    the best of 20 rollouts of 0.7 s at S*B = 1024 beat the best of 5 of 3.9 s at 4096 by 34 %, while
+    their medians agreed to 5 %), which made the larger batches look slower than they are."""
+    return 100 if batch <= 1024 else max(1, 102_400 // batch)
+
+
 def _time(fns: list[Callable[[], Any]], min_s: float = 0.5, max_rounds: int = 5) -> list[float]:
     """Best wall time of each fn over up to max_rounds rounds (at least one, more while a round
     took under min_s), after a warm-up call of each (compiles). Each round calls every fn once, so
@@ -395,9 +435,9 @@ def run(quick: bool, names: list[str], cores: int) -> dict[str, Any]:
     notes: list[str] = []
     impls = _make_impls(names, notes, cores)
     shapes = [(2, 64)] if quick else [(2, 64), (2, 128), (4, 64), (4, 128)]
-    batches = [1024, 4096] if quick else [1, 64, 1024, 4096, 16384]
-    steps = 100
+    batches = [1024, 4096, 16384] if quick else [1, 64, 1024, 4096, 16384]
     rows, train, latency = [], [], {}
+    gemm = 0.0  # the best GEMM rate of the run, measured again before each batch's timing (VM load)
     for n, width in shapes:
         for impl in impls:
             impl.setup(n, width)
@@ -412,9 +452,11 @@ def run(quick: bool, names: list[str], cores: int) -> dict[str, Any]:
                     f"{impl.name} disagrees with {ref_impl.name}: {err:.2e} (n={n}, width={width})"
                 )
         for batch in batches:
+            steps = _steps(batch)
             q0, qd0, tau = _states(n, batch, steps)
+            gemm = max(gemm, gemm_gflops(cores))
             fns = [lambda impl=impl, a=(q0, qd0, tau): impl.rollout(*a) for impl in impls]
-            for impl, sec in zip(impls, _time(fns, max_rounds=2 if batch >= 4096 else 3), strict=True):
+            for impl, sec in zip(impls, _time(fns, max_rounds=3), strict=True):
                 row = {
                     "impl": impl.name,
                     "n": n,
@@ -439,14 +481,21 @@ def run(quick: bool, names: list[str], cores: int) -> dict[str, Any]:
             for impl in impls:
                 if isinstance(impl, WarpImpl):
                     latency = impl.latency()
-    return {"rows": rows, "train": train, "latency": latency, "notes": notes}
+    for row in rows:
+        if row["impl"] == "warp":
+            flops = dense_flops_per_state_step(row["n"], row["width"]) * row["state_steps_per_s"]
+            row["bound_fraction"] = flops / 1e9 / gemm
+    bound = {"gemm_gflops": gemm, "cores": cores, "gemm": "torch.mm float32 1024 x 1024, best of the run"}
+    return {"rows": rows, "train": train, "latency": latency, "notes": notes, "bound": [bound]}
 
 
 def _table(result: dict[str, Any]) -> str:
     lines = [
         f"{'impl':14s} {'n':>2s} {'width':>5s} {'batch':>6s} {'cores':>5s} "
-        f"{'state-steps/s':>14s} {'warp/best':>9s}"
+        f"{'state-steps/s':>14s} {'warp/best':>9s} {'of bound':>8s}"
     ]
+    for b in result.get("bound", []):
+        lines.insert(0, f"float32 GEMM ({b['gemm']}), {b['cores']} core(s): {b['gemm_gflops']:.1f} GFLOP/s")
     groups: dict[tuple, list[dict]] = {}
     for r in result["rows"]:
         groups.setdefault((r["n"], r["width"], r["batch"], r["cores"]), []).append(r)
@@ -457,7 +506,9 @@ def _table(result: dict[str, Any]) -> str:
         for r in group:
             lines.append(
                 f"{r['impl']:14s} {key[0]:2d} {key[1]:5d} {key[2]:6d} {key[3]:5d} "
-                f"{r['state_steps_per_s']:14.0f} " + (ratio if r["impl"] == "warp" else "")
+                f"{r['state_steps_per_s']:14.0f} "
+                + (ratio if r["impl"] == "warp" else "")
+                + (f" {r['bound_fraction']:7.1%}" if "bound_fraction" in r else "")
             )
     for t in result["train"]:
         lines.append(
@@ -483,7 +534,7 @@ _PACKAGES = {
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--json", required=True, help="output JSON path")
-    parser.add_argument("--quick", action="store_true", help="n=2, width 64, batch 1024 and 4096, one core")
+    parser.add_argument("--quick", action="store_true", help="n=2, width 64, S*B 1024-16384, one core")
     parser.add_argument(
         "--no-compile", action="store_true", help="skip torch.compile (its cold compile is slow)"
     )
@@ -507,7 +558,7 @@ def main(argv: list[str] | None = None) -> int:
     if len(cores) == 1:
         result = run(args.quick, names, cores=cores[0])
     else:  # one fresh process per core count: affinity and framework thread pools are per process
-        result = {"rows": [], "train": [], "latency": {}, "notes": []}
+        result = {"rows": [], "train": [], "latency": {}, "notes": [], "bound": []}
         for c in cores:
             part_path = f"{args.json}.cores{c}"
             cmd = [sys.executable, "-m", "benchmarks.rollout", "--json", part_path, "--cores", str(c)]
@@ -516,7 +567,7 @@ def main(argv: list[str] | None = None) -> int:
             with open(part_path) as fh:
                 part = json.load(fh)
             os.remove(part_path)
-            for key in ("rows", "train", "notes"):
+            for key in ("rows", "train", "notes", "bound"):
                 result[key] += part[key]
             result["latency"] = result["latency"] or part["latency"]
     result["environment"] = {"cpu": cpu_model(), "versions": versions}

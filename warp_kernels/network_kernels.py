@@ -221,7 +221,50 @@ def _dense_rows4_n2(
     c1 = one * w_in.dtype(0.0)
     c2 = one * w_in.dtype(0.0)
     c3 = one * w_in.dtype(0.0)
-    for i in range(w_in.shape[2]):
+    n_in = w_in.shape[2]
+    for i2 in range(n_in // 2):  # two inputs per trip: half the loop and index overhead per FMA
+        i = 2 * i2
+        hv = h_blk_in[s, blk, i]
+        j0 = jh_blk_in[s, blk, 0, i]
+        j1 = jh_blk_in[s, blk, 1, i]
+        w0 = w_in[s, o0, i]
+        w1 = w_in[s, o1, i]
+        w2 = w_in[s, o2, i]
+        w3 = w_in[s, o3, i]
+        z0 = z0 + w0 * hv
+        z1 = z1 + w1 * hv
+        z2 = z2 + w2 * hv
+        z3 = z3 + w3 * hv
+        a0 = a0 + w0 * j0
+        a1 = a1 + w1 * j0
+        a2 = a2 + w2 * j0
+        a3 = a3 + w3 * j0
+        c0 = c0 + w0 * j1
+        c1 = c1 + w1 * j1
+        c2 = c2 + w2 * j1
+        c3 = c3 + w3 * j1
+        i = i + 1
+        hv = h_blk_in[s, blk, i]
+        j0 = jh_blk_in[s, blk, 0, i]
+        j1 = jh_blk_in[s, blk, 1, i]
+        w0 = w_in[s, o0, i]
+        w1 = w_in[s, o1, i]
+        w2 = w_in[s, o2, i]
+        w3 = w_in[s, o3, i]
+        z0 = z0 + w0 * hv
+        z1 = z1 + w1 * hv
+        z2 = z2 + w2 * hv
+        z3 = z3 + w3 * hv
+        a0 = a0 + w0 * j0
+        a1 = a1 + w1 * j0
+        a2 = a2 + w2 * j0
+        a3 = a3 + w3 * j0
+        c0 = c0 + w0 * j1
+        c1 = c1 + w1 * j1
+        c2 = c2 + w2 * j1
+        c3 = c3 + w3 * j1
+    if n_in % 2 == 1:
+        i = n_in - 1
         hv = h_blk_in[s, blk, i]
         j0 = jh_blk_in[s, blk, 0, i]
         j1 = jh_blk_in[s, blk, 1, i]
@@ -336,7 +379,29 @@ def _dense_group_any(
     z5 = b_in[s, o5] * one
     z6 = b_in[s, o6] * one
     z7 = b_in[s, o7] * one
-    for i in range(n_in):
+    for i2 in range(n_in // 2):  # two inputs per trip (as _dense_rows4_n2)
+        i = 2 * i2
+        hv = h_blk_in[s, blk, i]
+        z0 = z0 + w_in[s, o0, i] * hv
+        z1 = z1 + w_in[s, o1, i] * hv
+        z2 = z2 + w_in[s, o2, i] * hv
+        z3 = z3 + w_in[s, o3, i] * hv
+        z4 = z4 + w_in[s, o4, i] * hv
+        z5 = z5 + w_in[s, o5, i] * hv
+        z6 = z6 + w_in[s, o6, i] * hv
+        z7 = z7 + w_in[s, o7, i] * hv
+        i = i + 1
+        hv = h_blk_in[s, blk, i]
+        z0 = z0 + w_in[s, o0, i] * hv
+        z1 = z1 + w_in[s, o1, i] * hv
+        z2 = z2 + w_in[s, o2, i] * hv
+        z3 = z3 + w_in[s, o3, i] * hv
+        z4 = z4 + w_in[s, o4, i] * hv
+        z5 = z5 + w_in[s, o5, i] * hv
+        z6 = z6 + w_in[s, o6, i] * hv
+        z7 = z7 + w_in[s, o7, i] * hv
+    if n_in % 2 == 1:
+        i = n_in - 1
         hv = h_blk_in[s, blk, i]
         z0 = z0 + w_in[s, o0, i] * hv
         z1 = z1 + w_in[s, o1, i] * hv
@@ -363,7 +428,29 @@ def _dense_group_any(
         a5 = wp.cw_mul(one, one) * w_in.dtype(0.0)
         a6 = wp.cw_mul(one, one) * w_in.dtype(0.0)
         a7 = wp.cw_mul(one, one) * w_in.dtype(0.0)
-        for i in range(n_in):
+        for i2 in range(n_in // 2):
+            i = 2 * i2
+            jv = jh_blk_in[s, blk, k, i]
+            a0 = a0 + w_in[s, o0, i] * jv
+            a1 = a1 + w_in[s, o1, i] * jv
+            a2 = a2 + w_in[s, o2, i] * jv
+            a3 = a3 + w_in[s, o3, i] * jv
+            a4 = a4 + w_in[s, o4, i] * jv
+            a5 = a5 + w_in[s, o5, i] * jv
+            a6 = a6 + w_in[s, o6, i] * jv
+            a7 = a7 + w_in[s, o7, i] * jv
+            i = i + 1
+            jv = jh_blk_in[s, blk, k, i]
+            a0 = a0 + w_in[s, o0, i] * jv
+            a1 = a1 + w_in[s, o1, i] * jv
+            a2 = a2 + w_in[s, o2, i] * jv
+            a3 = a3 + w_in[s, o3, i] * jv
+            a4 = a4 + w_in[s, o4, i] * jv
+            a5 = a5 + w_in[s, o5, i] * jv
+            a6 = a6 + w_in[s, o6, i] * jv
+            a7 = a7 + w_in[s, o7, i] * jv
+        if n_in % 2 == 1:
+            i = n_in - 1
             jv = jh_blk_in[s, blk, k, i]
             a0 = a0 + w_in[s, o0, i] * jv
             a1 = a1 + w_in[s, o1, i] * jv
