@@ -19,6 +19,7 @@ Units: SI (N m, rad/s², J); spreads and errors of normalised quantities are dim
 from __future__ import annotations
 
 import warnings
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -163,17 +164,6 @@ def ensemble_rollout(
 
 
 # ---------------------------------------------------------------------------------------------- in the loop
-def _seed_stats(x: np.ndarray, spread: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
-    """Mean and (population) std over the seed axis 0 of ``x [S, ...]`` by ufunc reductions: a
-    controller tick's few numbers, where ``ndarray.mean`` / ``std`` cost ~5-15 us each in Python."""
-    inv = 1.0 / x.shape[0]
-    mean = np.add.reduce(x, 0) * inv
-    if not spread:
-        return mean, None
-    d = x - mean
-    return mean, np.sqrt(np.add.reduce(d * d, 0) * inv)
-
-
 class EnsembleDynamics:
     """The mean over the seeds of a stacked model as a float64 numpy DynamicsModel, remembering the
     seeds' spread of its last call: for controllers that act on the ensemble mean and a supervisor
@@ -196,6 +186,7 @@ class EnsembleDynamics:
         if scale.shape != (self.n_dof,) or not np.all(np.isfinite(scale) & (scale > 0)):
             raise ValueError(f"tau_scale must be {self.n_dof} positive numbers, got {tau_scale!r}")
         self.tau_scale = scale
+        self._scale = scale.tolist()
         self.last_std: np.ndarray | None = None
         self.last_tau_std: np.ndarray | None = None
         self.uncertainty = 0.0
@@ -211,11 +202,13 @@ class EnsembleDynamics:
         ``max_j std_j / tau_scale_j``."""
         return (np.asarray(tau_std) / self.tau_scale).max(axis=-1)
 
-    def _tau_uncertainty(self, tau_seeds: np.ndarray) -> np.ndarray:
-        """Sets ``uncertainty`` from one state's ``[S, n]`` torques; returns their mean ``[n]``."""
-        mean, std = _seed_stats(tau_seeds)
-        self.uncertainty = float(self.uncertainties(std))
-        return mean
+    def _tau_uncertainty(self, stats: Sequence[float]) -> list[float]:
+        """Sets ``uncertainty`` from a ``seed_stats_at`` read; returns the seeds' mean tau [n]."""
+        n = self.n_dof
+        m = 5 * n + n * n + 2  # one seed's outputs
+        std = stats[m + 4 * n : m + 5 * n]
+        self.uncertainty = max(x / scale for x, scale in zip(std, self._scale, strict=True))
+        return list(stats[4 * n : 5 * n])
 
     def inverse(self, q, qd, qdd) -> np.ndarray:
         out = self._mean(self.all.inverse(q, qd, qdd))
@@ -238,36 +231,43 @@ class EnsembleDynamics:
         t, v = self.all.energy(q, qd)
         return self._mean(t), self._mean(v)
 
-    def _seeds_at(self, q, qd, qdd) -> list[np.ndarray] | None:
-        """Every seed's outputs at one state by the view's captured all-seeds call (the Warp view's
-        ``seeds_at``: [S, ...] views), or None for a view without one."""
-        fast = getattr(self.all, "seeds_at", None)
+    def _stats_at(self, q, qd, qdd) -> Sequence[float] | None:
+        """The seeds' mean and std of every output at one state from the view's captured all-seeds
+        call, which reduces over the seeds in the same replay (the Warp view's ``seed_stats_at``), or
+        None for a view without one."""
+        fast = getattr(self.all, "seed_stats_at", None)
         return None if fast is None else fast(list(q), list(qd), None if qdd is None else list(qdd))
 
     def inverse_at(self, q: list[float], qd: list[float], qdd: list[float]) -> list[float]:
         """The seeds' mean ``tau`` at one state (one all-seeds evaluation); sets ``uncertainty``."""
-        seeds = self._seeds_at(q, qd, qdd)
-        if seeds is not None:
-            tau = seeds[4]
-        else:
-            tau = np.asarray(self.all.inverse(np.array([q]), np.array([qd]), np.array([qdd])))[:, 0]
-        return self._tau_uncertainty(tau).tolist()
+        stats = self._stats_at(q, qd, qdd)
+        if stats is not None:
+            return self._tau_uncertainty(stats)
+        tau = np.asarray(self.all.inverse(np.array([q]), np.array([qd]), np.array([qdd])), dtype=np.float64)
+        self.uncertainty = float(self.uncertainties(tau[:, 0].std(axis=0)))
+        return tau[:, 0].mean(axis=0).tolist()
 
-    def terms_at(self, q, qd, qd_energy) -> tuple[list[list[float]], list[float], float, float]:
+    def terms_at(self, q, qd, qd_energy) -> tuple[list[Sequence[float]], list[float], float, float]:
         """The seeds' mean ``(A, b, T, V)`` at one state; ``uncertainty`` from the spread of ``b`` (the
-        torque at zero acceleration). One captured all-seeds evaluation where the view has ``seeds_at``
-        (the Warp view: A = H, T = 1/2 qd_e^T H qd_e is linear in H), else
+        torque at zero acceleration). One captured all-seeds evaluation where the view has
+        ``seed_stats_at`` (the Warp view: A = H, T = 1/2 qd_e^T H qd_e is linear in H), else
         :func:`sim.protocol.batched_terms_at` on the mean."""
-        seeds = self._seeds_at(q, qd, None)
-        if seeds is None:
+        stats = self._stats_at(q, qd, None)
+        if stats is None:
             out = batched_terms_at(self, q, qd, qd_energy)
             self.uncertainty = float(self.uncertainties(self.last_tau_std[0]))  # b's row
             return out
-        b = self._tau_uncertainty(seeds[4])
-        h = _seed_stats(seeds[5], spread=False)[0]
-        ve = np.asarray(qd_energy, dtype=np.float64)
-        t, v = float(0.5 * ve @ h @ ve), float(_seed_stats(seeds[7], spread=False)[0])
-        return h.tolist(), b.tolist(), t, v
+        n = self.n_dof
+        b = self._tau_uncertainty(stats)
+        k = 5 * n
+        h = [stats[k + i * n : k + i * n + n] for i in range(n)]
+        t = 0.0
+        for i in range(n):
+            row, acc = h[i], 0.0
+            for j in range(n):
+                acc += row[j] * qd_energy[j]
+            t += qd_energy[i] * acc
+        return h, b, 0.5 * t, stats[k + n * n + 1]
 
 
 def uncertainty_threshold(ensemble: EnsembleDynamics, arrays: dict[str, np.ndarray], quantile: float = 0.99):

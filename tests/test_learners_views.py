@@ -18,6 +18,7 @@ from learners.registry import build_model
 from sim.protocol import DynamicsModel, inverse_at, terms_at
 
 VIEW_RTOL = 1e-12  # float64 view vs float64 torch model, relative to max(1, |reference|)
+STATS_RTOL = 1e-12  # the captured call's seed mean / std vs numpy's over the seeds' own calls (float64)
 SEEDS = [3, 5, 7]
 N_DOF = 2
 WIDTH = 32  # a multiple of 16: the structured models take the single-state kernels
@@ -187,29 +188,26 @@ def test_decomposition_and_terms_of_the_warp_view():
 
 
 @pytest.mark.parametrize("name", ["delan-structured", "hnn-structured"])
-def test_all_seeds_single_state_call_equals_each_seed(name):
-    """``seeds_at`` (the ensemble's tick: one captured all-seeds call) gives each seed's own
-    single-state results bit for bit, with and without an acceleration; a seed view refuses it."""
+def test_all_seeds_single_state_stats_are_the_seeds_mean_and_std(name):
+    """``seed_stats_at`` (the ensemble's tick: one captured all-seeds call reducing over the seeds in
+    the same replay) gives the mean and population std over the seeds of each seed's own single-state
+    outputs, with and without an acceleration; a seed view refuses it."""
     model = _model(name)
     view = model.dynamics()
     q, qd, x = (a[0].tolist() for a in _states(b=1, seed=8))
     for qdd in (x, None):
-        out = [np.array(o) for o in view.seeds_at(q, qd, qdd)]
-        for k in range(len(SEEDS)):
-            seed = model.dynamics(k)
-            if qdd is not None:
-                np.testing.assert_array_equal(out[4][k], inverse_at(seed, q, qd, qdd))
-            else:
-                h, b, _, v = terms_at(seed, q, qd, qd)
-                np.testing.assert_array_equal(out[5][k], h)
-                np.testing.assert_array_equal(out[4][k], b)
-                assert out[7][k] == v
+        stats = np.asarray(view.seed_stats_at(q, qd, qdd))
+        seeds = np.array([model.dynamics(k)._one(q, qd, qdd) for k in range(len(SEEDS))])
+        m = seeds.shape[1]
+        np.testing.assert_allclose(stats[:m], seeds.mean(0), rtol=STATS_RTOL, atol=STATS_RTOL)
+        np.testing.assert_allclose(stats[m:], seeds.std(0), rtol=STATS_RTOL, atol=STATS_RTOL)
+        assert stats[m:].max() > 0.0  # the seeds differ
     view.terms(np.array([q]), np.array([qd]), tau=np.array([x]))  # the same B = 1 buffers, with a tau
-    free = np.array(view.seeds_at(q, qd, None)[0])  # the forward output is at tau = 0 again
+    free = view.seed_stats_at(q, qd, None)[:N_DOF]  # the forward output is at tau = 0 again
     at_rest = view.forward(np.array([q]), np.array([qd]), np.zeros((1, N_DOF)))[:, 0]
-    np.testing.assert_array_equal(free, at_rest)
+    np.testing.assert_allclose(free, at_rest.mean(0), rtol=STATS_RTOL, atol=STATS_RTOL)
     with pytest.raises(ValueError, match="every seed"):
-        model.dynamics(0).seeds_at(q, qd, None)
+        model.dynamics(0).seed_stats_at(q, qd, None)
 
 
 def test_view_is_a_snapshot_of_the_weights():

@@ -9,6 +9,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
+import numpy as np
 import warp as wp
 
 
@@ -98,6 +99,9 @@ class ControlCall:
     replay: Callable[[], Any]  # the captured launches (replay.DirectReplay on the CPU, else a graph's)
     inputs: wp.array  # [4, S, B, n]: q, qd, qdd, tau
     out_buffer: wp.array  # [5 SBn + SBn^2 + 2 SB]: qdd_out, hqdd, c, g, tau_out, h, t, v (flattened)
+    # recorded_control(seed_stats=True): [2 M], M = out_buffer.size / S: over the seeds, the mean of
+    # every output in one seed's layout of out_buffer, then the (population) std in the same layout
+    seed_stats: wp.array | None = None
 
     @property
     def outputs(self) -> list[wp.array]:
@@ -138,3 +142,19 @@ def one_buffer(shapes: Sequence[tuple[int, ...]], dtype: Any, device: Any) -> tu
         views.append(view)
         offset += math.prod(shape)
     return buffer, views
+
+
+def seed_stats_args(shapes: Sequence[tuple[int, ...]], buffer: wp.array) -> list[Any]:
+    """``seed_mean_std_kernel``'s arguments over ``buffer``, in which seed-stacked arrays of ``shapes``
+    (``[S, ...]`` each) lie one after the other (``one_buffer``): for every element of one seed's
+    layout, where its seed 0 lies and the distance between seeds; the output ``[2 M]`` last."""
+    first, stride, offset = [], [], 0
+    for shape in shapes:
+        m = math.prod(shape[1:])
+        first += range(offset, offset + m)
+        stride += [m] * m
+        offset += math.prod(shape)
+    dev = buffer.device
+    idx = [wp.array(np.asarray(x, dtype=np.int32), dtype=wp.int32, device=dev) for x in (first, stride)]
+    stats = wp.zeros(2 * len(first), dtype=buffer.dtype, device=dev)
+    return [buffer, *idx, shapes[0][0], stats]

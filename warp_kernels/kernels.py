@@ -516,6 +516,30 @@ def copy_kernel(x_in: wp.array3d(dtype=Any), y_out: wp.array3d(dtype=Any)):
 
 
 @wp.kernel
+def seed_mean_std_kernel(
+    x_in: wp.array(dtype=Any),
+    first_in: wp.array(dtype=wp.int32),
+    stride_in: wp.array(dtype=wp.int32),
+    n_seeds: int,
+    stats_out: wp.array(dtype=Any),
+):
+    """Over the seeds of a seed-stacked buffer, element j's mean (stats_out[j]) and population std
+    (stats_out[M + j], M = len(first_in)); seed k's value is x[first[j] + k stride[j]]. Thread per j."""
+    j = wp.tid()
+    m = first_in.shape[0]
+    acc = x_in.dtype(0.0)
+    for k in range(n_seeds):
+        acc += x_in[first_in[j] + k * stride_in[j]]
+    mean = acc / x_in.dtype(n_seeds)
+    var = x_in.dtype(0.0)
+    for k in range(n_seeds):
+        d = x_in[first_in[j] + k * stride_in[j]] - mean
+        var += d * d
+    stats_out[j] = mean
+    stats_out[m + j] = wp.sqrt(var / x_in.dtype(n_seeds))
+
+
+@wp.kernel
 def load_step_kernel(
     seq_in: wp.array4d(dtype=Any), t_in: wp.array(dtype=wp.int32), y_out: wp.array3d(dtype=Any)
 ):
@@ -686,6 +710,7 @@ ALL_KERNELS = (
     axpy_kernel,
     accumulate_kernel,
     copy_kernel,
+    seed_mean_std_kernel,
     load_step_kernel,
     store_step_kernel,
     count_step_kernel,

@@ -21,7 +21,15 @@ from warp_kernels import kernels as K
 from warp_kernels import lane_dynamics as LD
 from warp_kernels import network_kernels as NK
 from warp_kernels import row_kernels as RK
-from warp_kernels.buffers import ControlCall, NetBuffers, RecordedCall, RowWorkspace, Workspace, one_buffer
+from warp_kernels.buffers import (
+    ControlCall,
+    NetBuffers,
+    RecordedCall,
+    RowWorkspace,
+    Workspace,
+    one_buffer,
+    seed_stats_args,
+)
 from warp_kernels.errors import KernelShapeError
 from warp_kernels.replay import LaunchRecorder, capture_graph
 from warp_kernels.spec import MLPSpec, head_size, net_names, param_shapes
@@ -146,28 +154,37 @@ class StructuredModel:
         call()  # allocates the workspaces outside the capture
         return RecordedCall(x, v, a, out, other, capture_graph(self.device, call))
 
-    def recorded_control(self, n_states: int = 1, seed: int | None = None) -> ControlCall:
+    def recorded_control(
+        self, n_states: int = 1, seed: int | None = None, seed_stats: bool = False
+    ) -> ControlCall:
         """Capture ``control`` on fixed buffers: everything a controller needs per tick in one replay.
 
         ``seed``: evaluate that seed alone (buffers ``[1, n_states, ...]``, on ``seed_model(seed)``),
-        or every seed (None, ``[S, n_states, ...]``: ensembles). Write ``q, qd, qdd, tau``, call
-        ``.run()``, read the outputs (see ControlCall). The weights are read at each run."""
+        or every seed (None, ``[S, n_states, ...]``: ensembles). ``seed_stats`` (every seed, S >= 2):
+        the same replay also reduces the outputs over the seeds (``ControlCall.seed_stats``: their
+        mean and std, one launch). Write ``q, qd, qdd, tau``, call ``.run()``, read the outputs (see
+        ControlCall). The weights are read at each run."""
         model = self if seed is None else self.seed_model(seed)
         s, b, n = model.n_seeds, int(n_states), self.n_dof
+        if seed_stats and (seed is not None or s < 2):
+            raise KernelShapeError("seed_stats reduces over every seed of a stack of at least 2 seeds")
         inputs = wp.zeros((4, s, b, n), dtype=self.scalar, device=self.device)
         ins = [inputs[k] for k in range(4)]
         shapes = [(s, b, n)] * 5 + [(s, b, n, n), (s, b), (s, b)]
         buffer, outs = one_buffer(shapes, self.scalar, self.device)  # one read gets every output
+        stats = seed_stats_args(shapes, buffer) if seed_stats else None
 
         def call() -> None:
             model.control(*ins, outs)
+            if stats is not None:
+                self._launch("seed_mean_std_kernel", (stats[1].shape[0],), stats)
 
         call()  # allocates the workspaces outside the capture
         if self.device.is_cpu:  # the kernel's own entry point (replay.DirectReplay): ~2 us less than a graph
             replay = model._recorder.record(call).run
         else:
             replay = functools.partial(wp.capture_launch, capture_graph(self.device, call))
-        return ControlCall(*ins, *outs, replay, inputs, buffer)
+        return ControlCall(*ins, *outs, replay, inputs, buffer, None if stats is None else stats[-1])
 
     def seed_model(self, seed: int) -> StructuredModel:
         """Seed ``seed`` alone as a one-seed StructuredModel on views of this model's weights and

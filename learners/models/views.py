@@ -162,6 +162,7 @@ class _Captured:
     out: list[np.ndarray]  # qdd, H qdd, c, g, tau, H, T, V
     flat: np.ndarray  # the inputs q, qd, qdd, tau as one flat view [4 S B n]
     flat_out: np.ndarray  # the outputs as one flat view (ControlCall.out_buffer)
+    stats: np.ndarray | None = None  # ControlCall.seed_stats (all seeds, B = 1)
     zero: list[bool] = field(default_factory=lambda: [True, True])  # qdd, tau buffers hold zeros
 
     def __post_init__(self) -> None:
@@ -171,7 +172,8 @@ class _Captured:
         self.in_mv, self.out_mv = memoryview(self.flat), memoryview(self.flat_out)
         self.pack2, self.pack3 = struct.Struct(f"{2 * m}d"), struct.Struct(f"{3 * m}d")
         self.unpack_out = struct.Struct(f"{self.flat_out.size}d")
-        self.per_seed = [o[:, 0] for o in self.out]  # B = 1: [S, ...] views of every output
+        if self.stats is not None:
+            self.stats_mv, self.unpack_stats = memoryview(self.stats), struct.Struct(f"{self.stats.size}d")
 
     def load_one(self, q: list[float], qd: list[float], qdd: list[float] | None, zeros: list[float]) -> None:
         """Write one state (n floats each; qdd None: zero; tau zero) for every seed of a B = 1 call:
@@ -255,11 +257,13 @@ class WarpDynamics:
 
     def _capture(self, b: int) -> _Captured:
         if b not in self._captured:
-            call = self.warp_model.recorded_control(b)
+            stats = b == 1 and not self.single and self.n_seeds >= 2  # an ensemble's tick
+            call = self.warp_model.recorded_control(b, seed_stats=stats)
             flat = call.inputs.numpy()
             bufs = list(flat)  # q, qd, qdd, tau [S, B, n] (views)
             outs = [a.numpy() for a in call.outputs]
-            self._captured[b] = _Captured(call, *bufs, outs, flat.reshape(-1), call.out_buffer.numpy())
+            st = call.seed_stats.numpy() if stats else None
+            self._captured[b] = _Captured(call, *bufs, outs, flat.reshape(-1), call.out_buffer.numpy(), st)
         return self._captured[b]
 
     def _run(self, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray | None, tau: np.ndarray | None):
@@ -337,17 +341,18 @@ class WarpDynamics:
         self._last = None  # the buffers the cache refers to have changed
         return c.unpack_out.unpack_from(c.out_mv)
 
-    def seeds_at(self, q: list[float], qd: list[float], qdd: list[float] | None) -> list[np.ndarray]:
-        """Every seed's outputs at one state (n floats each; qdd None: zero) from the captured
-        all-seeds B = 1 call: ``[qdd (at tau = 0), H qdd, c, g, tau [S, n], H [S, n, n], T, V [S]]``,
-        views of the call's buffers (valid up to the next evaluation). For an ensemble's tick."""
+    def seed_stats_at(self, q: list[float], qd: list[float], qdd: list[float] | None) -> tuple[float, ...]:
+        """Over the seeds, the mean and the std of every output at one state (qdd None: zero), from
+        the captured all-seeds B = 1 call, which reduces over the seeds in the same replay: ``2 M``
+        floats, the means in the layout of one seed's read (qdd at tau = 0, H qdd, c, g, tau [n]
+        each, H [n n], T, V; M = 5 n + n^2 + 2), then the stds in that layout. An ensemble's tick."""
         if self.single:
-            raise ValueError("seeds_at evaluates every seed: use model.dynamics()")
+            raise ValueError("seed_stats_at evaluates every seed: use model.dynamics()")
         c = self._captured[1]
         c.load_one(q, qd, qdd, self._zeros)
         c.call.run()
         self._last = None
-        return c.per_seed
+        return c.unpack_stats.unpack_from(c.stats_mv)
 
     def inverse_at(self, q: list[float], qd: list[float], qdd: list[float]) -> list[float]:
         """``tau = H qdd + c + g`` (n floats) at one state: one captured kernel call."""
