@@ -12,7 +12,7 @@ from typing import Any
 
 import warp as wp
 
-from warp_kernels.network_kernels import CPU_FLAGS
+from warp_kernels.network_kernels import CPU_FLAGS, _nonneg
 
 wp.set_module_options({"enable_backward": False, "cpu_compiler_flags": CPU_FLAGS})
 
@@ -105,14 +105,18 @@ def _chol_factor_h(
     ch_ws: wp.array4d(dtype=Any),
 ):
     """Cholesky factor C of H = L L^T + eps I into ch_ws[s, b] (lower triangle)."""
-    for j in range(n):
-        for i in range(j, n):
+    for j_ in range(n):
+        j = _nonneg(j_)
+        for i_ in range(j, n):
+            i = _nonneg(i_)
             hij = lz.dtype(0.0)
-            for k in range(j + 1):
+            for k_ in range(j + 1):
+                k = _nonneg(k_)
                 hij = hij + _chol_l(lz, s, b, i, k, n, alpha, eps) * _chol_l(lz, s, b, j, k, n, alpha, eps)
             if i == j:
                 hij = hij + eps
-            for k in range(j):
+            for k_ in range(j):
+                k = _nonneg(k_)
                 hij = hij - ch_ws[s, b, i, k] * ch_ws[s, b, j, k]
             if i == j:
                 ch_ws[s, b, j, j] = wp.sqrt(hij)
@@ -125,15 +129,19 @@ def _chol_solve_row(
     ch_ws: wp.array4d(dtype=Any), s: int, b: int, n: int, vec_ws: wp.array4d(dtype=Any), row: int
 ):
     """vec_ws[s, b, row] <- (C C^T)^-1 vec_ws[s, b, row], in place."""
-    for i in range(n):
+    for i_ in range(n):
+        i = _nonneg(i_)
         v = vec_ws[s, b, row, i]
-        for k in range(i):
+        for k_ in range(i):
+            k = _nonneg(k_)
             v = v - ch_ws[s, b, i, k] * vec_ws[s, b, row, k]
         vec_ws[s, b, row, i] = v / ch_ws[s, b, i, i]
-    for ii in range(n):
+    for ii_ in range(n):
+        ii = _nonneg(ii_)
         i = n - 1 - ii
         v = vec_ws[s, b, row, i]
-        for k in range(i + 1, n):
+        for k_ in range(i + 1, n):
+            k = _nonneg(k_)
             v = v - ch_ws[s, b, k, i] * vec_ws[s, b, row, k]
         vec_ws[s, b, row, i] = v / ch_ws[s, b, i, i]
 
@@ -151,9 +159,11 @@ def _lt_times(
     row: int,
 ):
     """vec_ws[s, b, row] <- L^T x[s, b]."""
-    for j in range(n):
+    for j_ in range(n):
+        j = _nonneg(j_)
         v = lz.dtype(0.0)
-        for i in range(j, n):
+        for i_ in range(j, n):
+            i = _nonneg(i_)
             v = v + _chol_l(lz, s, b, i, j, n, alpha, eps) * x[s, b, i]
         vec_ws[s, b, row, j] = v
 
@@ -169,10 +179,13 @@ def _pd_matrix(
     m_out: wp.array4d(dtype=Any),
 ):
     """m_out[s, b] <- L L^T + eps I (H for DeLaN, H^-1 for HNN), the full symmetric matrix."""
-    for i in range(n):
-        for j in range(n):
+    for i_ in range(n):
+        i = _nonneg(i_)
+        for j_ in range(n):
+            j = _nonneg(j_)
             mij = lz.dtype(0.0)
-            for k in range(wp.min(i, j) + 1):
+            for k_ in range(wp.min(i, j) + 1):
+                k = _nonneg(k_)
                 mij = mij + _chol_l(lz, s, b, i, k, n, alpha, eps) * _chol_l(lz, s, b, j, k, n, alpha, eps)
             if i == j:
                 mij = mij + eps

@@ -19,7 +19,7 @@ from warp_kernels.cholesky import (
     _chol_solve_row,
     _lt_times,
 )
-from warp_kernels.network_kernels import CPU_FLAGS
+from warp_kernels.network_kernels import CPU_FLAGS, _nonneg
 
 wp.set_module_options({"enable_backward": False, "cpu_compiler_flags": CPU_FLAGS})
 
@@ -44,13 +44,17 @@ def ham_forward_kernel(
     alpha = hyper_in[0]
     eps = hyper_in[1]
     _lt_times(lz_in, s, b, n, alpha, eps, p_in, vec_ws, 0)
-    for k in range(n):
+    for k_ in range(n):
+        k = _nonneg(k_)
         qv = eps * p_in[s, b, k]
-        for j in range(k + 1):
+        for j_ in range(k + 1):
+            j = _nonneg(j_)
             qv = qv + _chol_l(lz_in, s, b, k, j, n, alpha, eps) * vec_ws[s, b, 0, j]
         y = lz_in.dtype(0.0)
-        for i in range(n):
-            for j in range(i + 1):
+        for i_ in range(n):
+            i = _nonneg(i_)
+            for j_ in range(i + 1):
+                j = _nonneg(j_)
                 y = y + _chol_dl(lz_in, ljz_in, s, b, i, j, k, n, alpha) * p_in[s, b, i] * vec_ws[s, b, 0, j]
         qdot_out[s, b, k] = qv
         pdot_out[s, b, k] = tau_in[s, b, k] - vjz_in[s, b, k, v_row] - y
@@ -80,24 +84,30 @@ def ham_forward_bwd_kernel(
     zero = p_in.dtype(0.0)
     _lt_times(lz_in, s, b, n, alpha, eps, p_in, vec_ws, 0)  # u = L^T p
     _lt_times(lz_in, s, b, n, alpha, eps, adj_qdot_in, vec_ws, 4)  # L^T adj_qdot
-    for j in range(n):  # adj_u (row 5)
+    for j_ in range(n):  # adj_u (row 5)
+        j = _nonneg(j_)
         v = vec_ws[s, b, 4, j]
-        for i in range(j, n):
-            for k in range(n):
+        for i_ in range(j, n):
+            i = _nonneg(i_)
+            for k_ in range(n):
+                k = _nonneg(k_)
                 v = (
                     v
                     - adj_pdot_in[s, b, k] * _chol_dl(lz_in, ljz_in, s, b, i, j, k, n, alpha) * p_in[s, b, i]
                 )
         vec_ws[s, b, 5, j] = v
-    for i in range(n):
+    for i_ in range(n):
+        i = _nonneg(i_)
         pi = p_in[s, b, i]
         ap = eps * adj_qdot_in[s, b, i]
-        for j in range(i + 1):
+        for j_ in range(i + 1):
+            j = _nonneg(j_)
             uj = vec_ws[s, b, 0, j]
             adj_l = adj_qdot_in[s, b, i] * uj + pi * vec_ws[s, b, 5, j]
             _acc_l_adjoint(lz_in, s, b, i, j, n, alpha, adj_l, adj_lz_out)
             ap = ap + _chol_l(lz_in, s, b, i, j, n, alpha, eps) * vec_ws[s, b, 5, j]
-            for k in range(n):
+            for k_ in range(n):
+                k = _nonneg(k_)
                 ak = adj_pdot_in[s, b, k]
                 adj_dl = -ak * pi * uj
                 _acc_chol_adjoint(lz_in, ljz_in, s, b, i, j, k, n, alpha, adj_dl, adj_lz_out, adj_ljz_out)
@@ -138,29 +148,37 @@ def _ham_decomposition_state(
     alpha = hyper_in[0]
     eps = hyper_in[1]
     _chol_factor_h(lz_in, s, b, n, alpha, eps, ch_ws)
-    for i in range(n):
+    for i_ in range(n):
+        i = _nonneg(i_)
         vec_ws[s, b, 0, i] = qd_in[s, b, i]
         vec_ws[s, b, 1, i] = qdd_in[s, b, i]
     _chol_solve_row(ch_ws, s, b, n, vec_ws, 0)
     _chol_solve_row(ch_ws, s, b, n, vec_ws, 1)
-    for i in range(n):
-        for j in range(n):
+    for i_ in range(n):
+        i = _nonneg(i_)
+        for j_ in range(n):
+            j = _nonneg(j_)
             v = lz_in.dtype(0.0)
             if j <= i:
-                for k in range(n):
+                for k_ in range(n):
+                    k = _nonneg(k_)
                     v = v + _chol_dl(lz_in, ljz_in, s, b, i, j, k, n, alpha) * qd_in[s, b, k]
             ld_ws[s, b, i, j] = v
-    for j in range(n):
+    for j_ in range(n):
+        j = _nonneg(j_)
         u = lz_in.dtype(0.0)
         w = lz_in.dtype(0.0)
-        for i in range(j, n):
+        for i_ in range(j, n):
+            i = _nonneg(i_)
             u = u + _chol_l(lz_in, s, b, i, j, n, alpha, eps) * vec_ws[s, b, 0, i]
             w = w + ld_ws[s, b, i, j] * vec_ws[s, b, 0, i]
         vec_ws[s, b, 2, j] = u
         vec_ws[s, b, 3, j] = w
-    for i in range(n):
+    for i_ in range(n):
+        i = _nonneg(i_)
         r = lz_in.dtype(0.0)
-        for j in range(i + 1):
+        for j_ in range(i + 1):
+            j = _nonneg(j_)
             r = (
                 r
                 + ld_ws[s, b, i, j] * vec_ws[s, b, 2, j]
@@ -168,10 +186,13 @@ def _ham_decomposition_state(
             )
         vec_ws[s, b, 4, i] = r
     _chol_solve_row(ch_ws, s, b, n, vec_ws, 4)
-    for k in range(n):
+    for k_ in range(n):
+        k = _nonneg(k_)
         y = lz_in.dtype(0.0)
-        for i in range(n):
-            for j in range(i + 1):
+        for i_ in range(n):
+            i = _nonneg(i_)
+            for j_ in range(i + 1):
+                j = _nonneg(j_)
                 y = (
                     y
                     + _chol_dl(lz_in, ljz_in, s, b, i, j, k, n, alpha)
@@ -250,26 +271,35 @@ def _ham_control_state(
     alpha = hyper_in[0]
     eps = hyper_in[1]
     t = lz_in.dtype(0.0)
-    for i in range(n):
+    for i_ in range(n):
+        i = _nonneg(i_)
         t = t + qd_in[s, b, i] * vec_ws[s, b, 0, i]
     t_out[s, b] = lz_in.dtype(0.5) * t
     pot_out[s, b] = vz_in[s, b, v_row]
-    for j in range(n):  # H e_j by Cholesky solves of H^-1 (row 5)
-        for i in range(n):
+    for j_ in range(n):  # H e_j by Cholesky solves of H^-1 (row 5)
+        j = _nonneg(j_)
+        for i_ in range(n):
+            i = _nonneg(i_)
             vec_ws[s, b, 5, i] = lz_in.dtype(0.0)
         vec_ws[s, b, 5, j] = lz_in.dtype(1.0)
         _chol_solve_row(ch_ws, s, b, n, vec_ws, 5)
-        for i in range(n):
+        for i_ in range(n):
+            i = _nonneg(i_)
             h_out[s, b, i, j] = vec_ws[s, b, 5, i]
-    for i in range(n):  # r = tau - c - g (row 6), then L^T r (row 2)
+    for i_ in range(n):  # r = tau - c - g (row 6), then L^T r (row 2)
+        i = _nonneg(i_)
         vec_ws[s, b, 6, i] = tau_in[s, b, i] - c_out[s, b, i] - g_out[s, b, i]
-    for j in range(n):
+    for j_ in range(n):
+        j = _nonneg(j_)
         u = lz_in.dtype(0.0)
-        for i in range(j, n):
+        for i_ in range(j, n):
+            i = _nonneg(i_)
             u = u + _chol_l(lz_in, s, b, i, j, n, alpha, eps) * vec_ws[s, b, 6, i]
         vec_ws[s, b, 2, j] = u
-    for i in range(n):
+    for i_ in range(n):
+        i = _nonneg(i_)
         a = eps * vec_ws[s, b, 6, i]
-        for j in range(i + 1):
+        for j_ in range(i + 1):
+            j = _nonneg(j_)
             a = a + _chol_l(lz_in, s, b, i, j, n, alpha, eps) * vec_ws[s, b, 2, j]
         qdd_out[s, b, i] = a

@@ -54,6 +54,7 @@ from warp_kernels.network_kernels import (
     CPU_FLAGS,
     LANES,
     _mlp2_block,
+    _nonneg,
     activation_blk_kernel,
     dense_blk_fwd_kernel,
     features_blk_fwd_kernel,
@@ -81,17 +82,22 @@ def _lag_setup(
     vec_ws: wp.array4d(dtype=Any),
 ):
     """Ld = dL/dt = sum_k dL/dq_k qd_k into ld_ws; u = L^T qd (row 0); w = Ld^T qd (row 1)."""
-    for i in range(n):
-        for j in range(n):
+    for i_ in range(n):
+        i = _nonneg(i_)
+        for j_ in range(n):
+            j = _nonneg(j_)
             v = lz.dtype(0.0)
             if j <= i:
-                for k in range(n):
+                for k_ in range(n):
+                    k = _nonneg(k_)
                     v = v + _chol_dl(lz, ljz, s, b, i, j, k, n, alpha) * qd[s, b, k]
             ld_ws[s, b, i, j] = v
     _lt_times(lz, s, b, n, alpha, eps, qd, vec_ws, 0)
-    for j in range(n):
+    for j_ in range(n):
+        j = _nonneg(j_)
         v = lz.dtype(0.0)
-        for i in range(j, n):
+        for i_ in range(j, n):
+            i = _nonneg(i_)
             v = v + ld_ws[s, b, i, j] * qd[s, b, i]
         vec_ws[s, b, 1, j] = v
 
@@ -112,14 +118,17 @@ def _lag_coriolis(
 ):
     """c_i = (Ld u + L w)_i - sum_{a>=c} dL_ac/dq_i qd_a u_c (after _lag_setup)."""
     c = lz.dtype(0.0)
-    for j in range(i + 1):
+    for j_ in range(i + 1):
+        j = _nonneg(j_)
         c = (
             c
             + ld_ws[s, b, i, j] * vec_ws[s, b, 0, j]
             + _chol_l(lz, s, b, i, j, n, alpha, eps) * vec_ws[s, b, 1, j]
         )
-    for a in range(n):
-        for cc in range(a + 1):
+    for a_ in range(n):
+        a = _nonneg(a_)
+        for cc_ in range(a + 1):
+            cc = _nonneg(cc_)
             c = c - _chol_dl(lz, ljz, s, b, a, cc, i, n, alpha) * qd[s, b, a] * vec_ws[s, b, 0, cc]
     return c
 
@@ -148,9 +157,11 @@ def _lag_decomposition_state(
     eps = hyper_in[1]
     _lag_setup(lz_in, ljz_in, s, b, n, alpha, eps, qd_in, ld_ws, vec_ws)
     _lt_times(lz_in, s, b, n, alpha, eps, qdd_in, vec_ws, 2)
-    for i in range(n):
+    for i_ in range(n):
+        i = _nonneg(i_)
         hq = eps * qdd_in[s, b, i]
-        for j in range(i + 1):
+        for j_ in range(i + 1):
+            j = _nonneg(j_)
             hq = hq + _chol_l(lz_in, s, b, i, j, n, alpha, eps) * vec_ws[s, b, 2, j]
         c = _lag_coriolis(lz_in, ljz_in, s, b, i, n, alpha, eps, qd_in, ld_ws, vec_ws)
         g = vjz_in[s, b, i, v_row]
@@ -265,12 +276,14 @@ def _lag_forward_state(
     alpha = hyper_in[0]
     eps = hyper_in[1]
     _lag_setup(lz_in, ljz_in, s, b, n, alpha, eps, qd_in, ld_ws, vec_ws)
-    for i in range(n):
+    for i_ in range(n):
+        i = _nonneg(i_)
         c = _lag_coriolis(lz_in, ljz_in, s, b, i, n, alpha, eps, qd_in, ld_ws, vec_ws)
         vec_ws[s, b, 6, i] = tau_in[s, b, i] - c - vjz_in[s, b, i, v_row]
     _chol_factor_h(lz_in, s, b, n, alpha, eps, ch_ws)
     _chol_solve_row(ch_ws, s, b, n, vec_ws, 6)
-    for i in range(n):
+    for i_ in range(n):
+        i = _nonneg(i_)
         qdd_out[s, b, i] = vec_ws[s, b, 6, i]
 
 
@@ -320,30 +333,38 @@ def _lag_inverse_adjoint(
     zero = lz.dtype(0.0)
     _lag_setup(lz, ljz, s, b, n, alpha, eps, qd, ld_ws, vec_ws)
     _lt_times(lz, s, b, n, alpha, eps, qdd, vec_ws, 2)
-    for j in range(n):  # La = L^T a (row 4)
+    for j_ in range(n):  # La = L^T a (row 4)
+        j = _nonneg(j_)
         v = zero
-        for i in range(j, n):
+        for i_ in range(j, n):
+            i = _nonneg(i_)
             v = v + _chol_l(lz, s, b, i, j, n, alpha, eps) * vec_ws[s, b, 3, i]
         vec_ws[s, b, 4, j] = v
-    for j in range(n):  # adj_u = Ld^T a - sum_k a_k sum_i dL_ij/dq_k qd_i (row 5)
+    for j_ in range(n):  # adj_u = Ld^T a - sum_k a_k sum_i dL_ij/dq_k qd_i (row 5)
+        j = _nonneg(j_)
         v = zero
-        for i in range(j, n):
+        for i_ in range(j, n):
+            i = _nonneg(i_)
             v = v + vec_ws[s, b, 3, i] * ld_ws[s, b, i, j]
-            for k in range(n):
+            for k_ in range(n):
+                k = _nonneg(k_)
                 v = v - vec_ws[s, b, 3, k] * _chol_dl(lz, ljz, s, b, i, j, k, n, alpha) * qd[s, b, i]
         vec_ws[s, b, 5, j] = v
-    for i in range(n):
+    for i_ in range(n):
+        i = _nonneg(i_)
         ai = vec_ws[s, b, 3, i]
         qdi = qd[s, b, i]
         aq = zero  # adj_qd_i, direct terms
-        for j in range(i + 1):
+        for j_ in range(i + 1):
+            j = _nonneg(j_)
             uj = vec_ws[s, b, 0, j]
             laj = vec_ws[s, b, 4, j]
             adj_l = ai * vec_ws[s, b, 2, j] + qdd[s, b, i] * laj + ai * vec_ws[s, b, 1, j]
             adj_l = adj_l + qdi * vec_ws[s, b, 5, j]
             _acc_l_adjoint(lz, s, b, i, j, n, alpha, adj_l, adj_lz_out)
             adj_ld = ai * uj + qdi * laj
-            for k in range(n):
+            for k_ in range(n):
+                k = _nonneg(k_)
                 dl = _chol_dl(lz, ljz, s, b, i, j, k, n, alpha)
                 adj_dl = adj_ld * qd[s, b, k] - vec_ws[s, b, 3, k] * qdi * uj
                 _acc_chol_adjoint(lz, ljz, s, b, i, j, k, n, alpha, adj_dl, adj_lz_out, adj_ljz_out)
@@ -354,7 +375,8 @@ def _lag_inverse_adjoint(
         adj_vjz_out[s, b, i, v_row] = adj_vjz_out[s, b, i, v_row] + ai
         if want_qdd != 0:
             hq = eps * ai
-            for j in range(i + 1):
+            for j_ in range(i + 1):
+                j = _nonneg(j_)
                 hq = hq + _chol_l(lz, s, b, i, j, n, alpha, eps) * vec_ws[s, b, 4, j]
             adj_qdd_out[s, b, i] = adj_qdd_out[s, b, i] + hq
 
@@ -379,7 +401,8 @@ def lag_inverse_bwd_kernel(
     """Adjoint of the inverse model w.r.t. the head outputs, qd and qdd; thread per (s, b)."""
     s, b = wp.tid()
     n = qd_in.shape[2]
-    for i in range(n):
+    for i_ in range(n):
+        i = _nonneg(i_)
         vec_ws[s, b, 3, i] = adj_tau_in[s, b, i]
     _lag_inverse_adjoint(
         lz_in, ljz_in, s, b, n, hyper_in[0], hyper_in[1], v_row, qd_in, qdd_in, 1, ld_ws, vec_ws,
@@ -412,10 +435,12 @@ def lag_forward_bwd_kernel(
     alpha = hyper_in[0]
     eps = hyper_in[1]
     _chol_factor_h(lz_in, s, b, n, alpha, eps, ch_ws)
-    for i in range(n):
+    for i_ in range(n):
+        i = _nonneg(i_)
         vec_ws[s, b, 6, i] = adj_qdd_in[s, b, i]
     _chol_solve_row(ch_ws, s, b, n, vec_ws, 6)
-    for i in range(n):
+    for i_ in range(n):
+        i = _nonneg(i_)
         lam = vec_ws[s, b, 6, i]
         adj_tau_out[s, b, i] = adj_tau_out[s, b, i] + lam
         vec_ws[s, b, 3, i] = -lam
@@ -443,13 +468,16 @@ def pd_matrix_energy_kernel(
     alpha = hyper_in[0]
     eps = hyper_in[1]
     t = lz_in.dtype(0.0)
-    for i in range(n):
+    for i_ in range(n):
+        i = _nonneg(i_)
         vi = v_in[s, b, i]
         t = t + eps * vi * vi
     _pd_matrix(lz_in, s, b, n, alpha, eps, m_out)
-    for j in range(n):
+    for j_ in range(n):
+        j = _nonneg(j_)
         u = lz_in.dtype(0.0)
-        for i in range(j, n):
+        for i_ in range(j, n):
+            i = _nonneg(i_)
             u = u + _chol_l(lz_in, s, b, i, j, n, alpha, eps) * v_in[s, b, i]
         t = t + u * u
     t_out[s, b] = lz_in.dtype(0.5) * t
@@ -477,10 +505,12 @@ def pd_energy_bwd_kernel(
     eps = hyper_in[1]
     at = adj_t_in[s, b]
     _lt_times(lz_in, s, b, n, alpha, eps, v_in, vec_ws, 0)
-    for i in range(n):
+    for i_ in range(n):
+        i = _nonneg(i_)
         vi = v_in[s, b, i]
         av = eps * vi
-        for j in range(i + 1):
+        for j_ in range(i + 1):
+            j = _nonneg(j_)
             uj = vec_ws[s, b, 0, j]
             av = av + _chol_l(lz_in, s, b, i, j, n, alpha, eps) * uj
             _acc_l_adjoint(lz_in, s, b, i, j, n, alpha, at * vi * uj, adj_lz_out)
@@ -501,8 +531,10 @@ def axpy_kernel(
 ):
     """y = x + h k, element-wise over [S, B, n] (views allowed); dim ``elementwise_dim``."""
     s, c = wp.tid()
-    for b in range(c * EW_STATES, wp.min(c * EW_STATES + EW_STATES, x_in.shape[1])):
-        for j in range(x_in.shape[2]):
+    for b_ in range(c * EW_STATES, wp.min(c * EW_STATES + EW_STATES, x_in.shape[1])):
+        b = _nonneg(b_)
+        for j_ in range(x_in.shape[2]):
+            j = _nonneg(j_)
             y_out[s, b, j] = x_in[s, b, j] + h * k_in[s, b, j]
 
 
@@ -510,33 +542,11 @@ def axpy_kernel(
 def copy_kernel(x_in: wp.array3d(dtype=Any), y_out: wp.array3d(dtype=Any)):
     """y = x element-wise over [S, B, n] (views allowed; a strided copy a graph capture can hold)."""
     s, c = wp.tid()
-    for b in range(c * EW_STATES, wp.min(c * EW_STATES + EW_STATES, x_in.shape[1])):
-        for j in range(x_in.shape[2]):
+    for b_ in range(c * EW_STATES, wp.min(c * EW_STATES + EW_STATES, x_in.shape[1])):
+        b = _nonneg(b_)
+        for j_ in range(x_in.shape[2]):
+            j = _nonneg(j_)
             y_out[s, b, j] = x_in[s, b, j]
-
-
-@wp.kernel
-def seed_mean_std_kernel(
-    x_in: wp.array(dtype=Any),
-    first_in: wp.array(dtype=wp.int32),
-    stride_in: wp.array(dtype=wp.int32),
-    n_seeds: int,
-    stats_out: wp.array(dtype=Any),
-):
-    """Over the seeds of a seed-stacked buffer, element j's mean (stats_out[j]) and population std
-    (stats_out[M + j], M = len(first_in)); seed k's value is x[first[j] + k stride[j]]. Thread per j."""
-    j = wp.tid()
-    m = first_in.shape[0]
-    acc = x_in.dtype(0.0)
-    for k in range(n_seeds):
-        acc += x_in[first_in[j] + k * stride_in[j]]
-    mean = acc / x_in.dtype(n_seeds)
-    var = x_in.dtype(0.0)
-    for k in range(n_seeds):
-        d = x_in[first_in[j] + k * stride_in[j]] - mean
-        var += d * d
-    stats_out[j] = mean
-    stats_out[m + j] = wp.sqrt(var / x_in.dtype(n_seeds))
 
 
 @wp.kernel
@@ -546,8 +556,10 @@ def load_step_kernel(
     """y = seq[:, :, t] for the step t held on the device (a step graph reads its own torque)."""
     s, c = wp.tid()
     t = t_in[0]
-    for b in range(c * EW_STATES, wp.min(c * EW_STATES + EW_STATES, y_out.shape[1])):
-        for j in range(y_out.shape[2]):
+    for b_ in range(c * EW_STATES, wp.min(c * EW_STATES + EW_STATES, y_out.shape[1])):
+        b = _nonneg(b_)
+        for j_ in range(y_out.shape[2]):
+            j = _nonneg(j_)
             y_out[s, b, j] = seq_in[s, b, t, j]
 
 
@@ -562,8 +574,10 @@ def store_step_kernel(
     """xs[:, :, t + 1] = x and vs[:, :, t + 1] = v for the step t held on the device."""
     s, c = wp.tid()
     t = t_in[0] + 1
-    for b in range(c * EW_STATES, wp.min(c * EW_STATES + EW_STATES, x_in.shape[1])):
-        for j in range(x_in.shape[2]):
+    for b_ in range(c * EW_STATES, wp.min(c * EW_STATES + EW_STATES, x_in.shape[1])):
+        b = _nonneg(b_)
+        for j_ in range(x_in.shape[2]):
+            j = _nonneg(j_)
             xs_out[s, b, t, j] = x_in[s, b, j]
             vs_out[s, b, t, j] = v_in[s, b, j]
 
@@ -578,8 +592,10 @@ def count_step_kernel(t_inout: wp.array(dtype=wp.int32)):
 def accumulate_kernel(x_in: wp.array3d(dtype=Any), h: Any, y_inout: wp.array3d(dtype=Any)):
     """y += h x, element-wise (the adjoint of axpy); y_inout is read and written."""
     s, c = wp.tid()
-    for b in range(c * EW_STATES, wp.min(c * EW_STATES + EW_STATES, x_in.shape[1])):
-        for j in range(x_in.shape[2]):
+    for b_ in range(c * EW_STATES, wp.min(c * EW_STATES + EW_STATES, x_in.shape[1])):
+        b = _nonneg(b_)
+        for j_ in range(x_in.shape[2]):
+            j = _nonneg(j_)
             y_inout[s, b, j] = y_inout[s, b, j] + h * x_in[s, b, j]
 
 
@@ -595,8 +611,10 @@ def axpy_pair_kernel(
 ):
     """x' = x + h kx and v' = v + h kv in one launch (an RK4 / Euler stage update)."""
     s, c = wp.tid()
-    for b in range(c * EW_STATES, wp.min(c * EW_STATES + EW_STATES, x_in.shape[1])):
-        for j in range(x_in.shape[2]):
+    for b_ in range(c * EW_STATES, wp.min(c * EW_STATES + EW_STATES, x_in.shape[1])):
+        b = _nonneg(b_)
+        for j_ in range(x_in.shape[2]):
+            j = _nonneg(j_)
             x_out[s, b, j] = x_in[s, b, j] + h * kx_in[s, b, j]
             v_out[s, b, j] = v_in[s, b, j] + h * kv_in[s, b, j]
 
@@ -621,8 +639,10 @@ def rk4_combine_pair_kernel(
     s, c = wp.tid()
     two = x_in.dtype(2.0)
     w = h / x_in.dtype(6.0)
-    for b in range(c * EW_STATES, wp.min(c * EW_STATES + EW_STATES, x_in.shape[1])):
-        for j in range(x_in.shape[2]):
+    for b_ in range(c * EW_STATES, wp.min(c * EW_STATES + EW_STATES, x_in.shape[1])):
+        b = _nonneg(b_)
+        for j_ in range(x_in.shape[2]):
+            j = _nonneg(j_)
             kx = kx1_in[s, b, j] + two * kx2_in[s, b, j] + two * kx3_in[s, b, j] + kx4_in[s, b, j]
             kv = kv1_in[s, b, j] + two * kv2_in[s, b, j] + two * kv3_in[s, b, j] + kv4_in[s, b, j]
             x_out[s, b, j] = x_in[s, b, j] + w * kx
@@ -647,8 +667,10 @@ def rk4_stage_adjoints_kernel(
     w = (1, 2, 2, 1) / 6 (overwrites)."""
     s, c = wp.tid()
     a = h / adj_x_in.dtype(6.0)
-    for b in range(c * EW_STATES, wp.min(c * EW_STATES + EW_STATES, adj_x_in.shape[1])):
-        for j in range(adj_x_in.shape[2]):
+    for b_ in range(c * EW_STATES, wp.min(c * EW_STATES + EW_STATES, adj_x_in.shape[1])):
+        b = _nonneg(b_)
+        for j_ in range(adj_x_in.shape[2]):
+            j = _nonneg(j_)
             gx = a * adj_x_in[s, b, j]
             gv = a * adj_v_in[s, b, j]
             adj_kx1_out[s, b, j] = gx
@@ -674,8 +696,10 @@ def rk4_stage_back_kernel(
     """Adjoint of the RK4 stage state y_i = y + c k_{i-1} for its adjoint adj_s: adj_y += adj_s,
     adj_k_{i-1} += c adj_s (positions and velocities)."""
     s, t = wp.tid()
-    for b in range(t * EW_STATES, wp.min(t * EW_STATES + EW_STATES, adj_sx_in.shape[1])):
-        for j in range(adj_sx_in.shape[2]):
+    for b_ in range(t * EW_STATES, wp.min(t * EW_STATES + EW_STATES, adj_sx_in.shape[1])):
+        b = _nonneg(b_)
+        for j_ in range(adj_sx_in.shape[2]):
+            j = _nonneg(j_)
             gx = adj_sx_in[s, b, j]
             gv = adj_sv_in[s, b, j]
             adj_x_inout[s, b, j] = adj_x_inout[s, b, j] + gx
@@ -710,7 +734,6 @@ ALL_KERNELS = (
     axpy_kernel,
     accumulate_kernel,
     copy_kernel,
-    seed_mean_std_kernel,
     load_step_kernel,
     store_step_kernel,
     count_step_kernel,

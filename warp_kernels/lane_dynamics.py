@@ -19,7 +19,7 @@ from typing import Any
 import warp as wp
 
 from warp_kernels.kernels import make_overloads
-from warp_kernels.network_kernels import ACT_SOFTPLUS, CPU_FLAGS, LANES, _act_slope_vec, _mlp2_block
+from warp_kernels.network_kernels import ACT_SOFTPLUS, CPU_FLAGS, LANES, _act_slope_vec, _mlp2_block, _nonneg
 
 wp.set_module_options({"enable_backward": False, "cpu_compiler_flags": CPU_FLAGS})
 
@@ -67,23 +67,29 @@ def _lv_setup(
 ):  # fmt: skip
     """Rows 0-4 of dyn_blk_ws, tau into row 5, and Ld into ld_blk_ws."""
     zero = one * hyper_in.dtype(0.0)
-    for i in range(n):
+    for i_ in range(n):
+        i = _nonneg(i_)
         sp, sg = _act_slope_vec(h_blk[s, wb, i] + one * hyper_in[0], ACT_SOFTPLUS)
         dyn_blk_ws[s, blk, 0, i] = sp + one * hyper_in[1]
         dyn_blk_ws[s, blk, 1, i] = sg
         dyn_blk_ws[s, blk, 2, i] = _lv_gather(qd_in, s, blk, i, zero)
         dyn_blk_ws[s, blk, 5, i] = _lv_gather(tau_in, s, blk, i, zero)
-    for i in range(n):
-        for j in range(i + 1):
+    for i_ in range(n):
+        i = _nonneg(i_)
+        for j_ in range(i + 1):
+            j = _nonneg(j_)
             v = zero
-            for k in range(n):
+            for k_ in range(n):
+                k = _nonneg(k_)
                 dl = _lv_dl(h_blk, jh_blk, dyn_blk_ws, s, wb, blk, i, j, k, n)
                 v = v + wp.cw_mul(dl, dyn_blk_ws[s, blk, 2, k])
             ld_blk_ws[s, blk, i, j] = v
-    for j in range(n):
+    for j_ in range(n):
+        j = _nonneg(j_)
         u = zero
         w = zero
-        for i in range(j, n):
+        for i_ in range(j, n):
+            i = _nonneg(i_)
             qd_i = dyn_blk_ws[s, blk, 2, i]
             u = u + wp.cw_mul(_lv_l(h_blk, dyn_blk_ws, s, wb, blk, i, j, n), qd_i)
             w = w + wp.cw_mul(ld_blk_ws[s, blk, i, j], qd_i)
@@ -97,14 +103,18 @@ def _lv_rhs(
     v_row: int, zero: Any, ld_blk_ws: wp.array4d(dtype=Any), dyn_blk_ws: wp.array4d(dtype=Any),
 ):  # fmt: skip
     """Row 5 of dyn_blk_ws: tau - c - g, c_i = (Ld u + L w)_i - sum_{a >= cc} dL_a,cc/dq_i qd_a u_cc."""
-    for i in range(n):
+    for i_ in range(n):
+        i = _nonneg(i_)
         c = zero
-        for j in range(i + 1):
+        for j_ in range(i + 1):
+            j = _nonneg(j_)
             c = c + wp.cw_mul(ld_blk_ws[s, blk, i, j], dyn_blk_ws[s, blk, 3, j])
             c = c + wp.cw_mul(_lv_l(h_blk, dyn_blk_ws, s, wb, blk, i, j, n), dyn_blk_ws[s, blk, 4, j])
-        for a in range(n):
+        for a_ in range(n):
+            a = _nonneg(a_)
             t = zero
-            for cc in range(a + 1):
+            for cc_ in range(a + 1):
+                cc = _nonneg(cc_)
                 dl = _lv_dl(h_blk, jh_blk, dyn_blk_ws, s, wb, blk, a, cc, i, n)
                 t = t + wp.cw_mul(dl, dyn_blk_ws[s, blk, 3, cc])
             c = c - wp.cw_mul(t, dyn_blk_ws[s, blk, 2, a])
@@ -118,15 +128,19 @@ def _lv_solve(
 ):  # fmt: skip
     """Row 5 of dyn_blk_ws <- H^-1 row 5, H = L L^T + eps I by its Cholesky factor C (ch_blk_ws)."""
     zero = one - one
-    for j in range(n):
-        for i in range(j, n):
+    for j_ in range(n):
+        j = _nonneg(j_)
+        for i_ in range(j, n):
+            i = _nonneg(i_)
             hij = zero
-            for k in range(j + 1):
+            for k_ in range(j + 1):
+                k = _nonneg(k_)
                 l_ik = _lv_l(h_blk, dyn_blk_ws, s, wb, blk, i, k, n)
                 hij = hij + wp.cw_mul(l_ik, _lv_l(h_blk, dyn_blk_ws, s, wb, blk, j, k, n))
             if i == j:
                 hij = hij + one * eps
-            for k in range(j):
+            for k_ in range(j):
+                k = _nonneg(k_)
                 hij = hij - wp.cw_mul(ch_blk_ws[s, blk, i, k], ch_blk_ws[s, blk, j, k])
             if i == j:
                 for lane in range(wp.static(LANES)):
@@ -134,15 +148,19 @@ def _lv_solve(
                 ch_blk_ws[s, blk, j, j] = hij
             else:
                 ch_blk_ws[s, blk, i, j] = wp.cw_div(hij, ch_blk_ws[s, blk, j, j])
-    for i in range(n):
+    for i_ in range(n):
+        i = _nonneg(i_)
         v = dyn_blk_ws[s, blk, 5, i]
-        for k in range(i):
+        for k_ in range(i):
+            k = _nonneg(k_)
             v = v - wp.cw_mul(ch_blk_ws[s, blk, i, k], dyn_blk_ws[s, blk, 5, k])
         dyn_blk_ws[s, blk, 5, i] = wp.cw_div(v, ch_blk_ws[s, blk, i, i])
-    for ii in range(n):
+    for ii_ in range(n):
+        ii = _nonneg(ii_)
         i = n - 1 - ii
         v = dyn_blk_ws[s, blk, 5, i]
-        for k in range(i + 1, n):
+        for k_ in range(i + 1, n):
+            k = _nonneg(k_)
             v = v - wp.cw_mul(ch_blk_ws[s, blk, k, i], dyn_blk_ws[s, blk, 5, k])
         dyn_blk_ws[s, blk, 5, i] = wp.cw_div(v, ch_blk_ws[s, blk, i, i])
 
@@ -202,7 +220,8 @@ def mlp2_lag_forward_blk_kernel(
     _lv_setup(h2_blk_out, jh2_blk_out, s, wb, blk, n, hyper_in, qd_in, tau_in, one, ld_blk_ws, dyn_blk_ws)
     _lv_rhs(h2_blk_out, jh2_blk_out, s, wb, blk, n, v_row, zero, ld_blk_ws, dyn_blk_ws)
     _lv_solve(h2_blk_out, s, wb, blk, n, hyper_in[1], one, ch_blk_ws, dyn_blk_ws)
-    for j in range(n):
+    for j_ in range(n):
+        j = _nonneg(j_)
         qdd = dyn_blk_ws[s, blk, 5, j]
         for lane in range(wp.static(LANES)):
             b = blk * LANES + lane

@@ -14,7 +14,7 @@ from typing import Any
 import warp as wp
 
 from warp_kernels.fastmath import softplus_slope, tanh_fast
-from warp_kernels.network_kernels import CPU_FLAGS, LANES
+from warp_kernels.network_kernels import CPU_FLAGS, LANES, _nonneg
 
 wp.set_module_options({"enable_backward": False, "cpu_compiler_flags": CPU_FLAGS})
 
@@ -146,7 +146,8 @@ def dense_act_blk_bwd_input_kernel(
     i0 = ig * 8
     zero = adj_z_blk_in[s, blk, 0] * w_in.dtype(0.0)
     u0, u1, u2, u3, u4, u5, u6, u7 = _zeros8(zero)
-    for o in range(n_out):
+    for o_ in range(n_out):
+        o = _nonneg(o_)
         u0, u1, u2, u3, u4, u5, u6, u7 = _wt_axpy8(
             w_in, s, o, i0, adj_z_blk_in[s, blk, o], u0, u1, u2, u3, u4, u5, u6, u7
         )
@@ -160,9 +161,11 @@ def dense_act_blk_bwd_input_kernel(
     d6, dd6 = _slope_curv_vec(z_blk_in[s, blk, wp.min(i0 + 6, m)], act_in)
     d7, dd7 = _slope_curv_vec(z_blk_in[s, blk, wp.min(i0 + 7, m)], act_in)
     t0, t1, t2, t3, t4, t5, t6, t7 = _zeros8(zero)
-    for k in range(n):
+    for k_ in range(n):
+        k = _nonneg(k_)
         v0, v1, v2, v3, v4, v5, v6, v7 = _zeros8(zero)
-        for o in range(n_out):
+        for o_ in range(n_out):
+            o = _nonneg(o_)
             v0, v1, v2, v3, v4, v5, v6, v7 = _wt_axpy8(
                 w_in, s, o, i0, adj_jz_blk_in[s, blk, k, o], v0, v1, v2, v3, v4, v5, v6, v7
             )
@@ -235,7 +238,7 @@ def dense_act_blk_bwd_input_n2_kernel(
     c3 = zero * w_in.dtype(1.0)
     n_out = w_in.shape[1]
     for o2 in range(n_out // 2):  # two outputs per trip: half the loop and index overhead per FMA
-        o = 2 * o2
+        o = _nonneg(2 * o2)
         g = adj_z_blk_in[s, blk, o]
         t0 = adj_jz_blk_in[s, blk, 0, o]
         t1 = adj_jz_blk_in[s, blk, 1, o]
@@ -331,7 +334,8 @@ def dense_blk_bwd_input_kernel(
         u1 = adj_h_blk_out[s, blk, i1]
         u2 = adj_h_blk_out[s, blk, i2]
         u3 = adj_h_blk_out[s, blk, i3]
-    for o in range(n_out):
+    for o_ in range(n_out):
+        o = _nonneg(o_)
         a = adj_z_blk_in[s, blk, o]
         u0 = u0 + w_in[s, o, i0] * a
         u1 = u1 + w_in[s, o, i1] * a
@@ -344,7 +348,8 @@ def dense_blk_bwd_input_kernel(
         adj_h_blk_out[s, blk, i2] = u2
     if i0 + 3 < n_in:
         adj_h_blk_out[s, blk, i3] = u3
-    for k in range(n):
+    for k_ in range(n):
+        k = _nonneg(k_)
         v0 = zero + zero
         v1 = zero + zero
         v2 = zero + zero
@@ -354,7 +359,8 @@ def dense_blk_bwd_input_kernel(
             v1 = adj_jh_blk_out[s, blk, k, i1]
             v2 = adj_jh_blk_out[s, blk, k, i2]
             v3 = adj_jh_blk_out[s, blk, k, i3]
-        for o in range(n_out):
+        for o_ in range(n_out):
+            o = _nonneg(o_)
             a = adj_jz_blk_in[s, blk, k, o]
             v0 = v0 + w_in[s, o, i0] * a
             v1 = v1 + w_in[s, o, i1] * a
@@ -431,7 +437,8 @@ def dense_blk_bwd_weights_kernel(
         b1 = zero
         b2 = zero
         b3 = zero
-        for blk in range(blk0, blk1):
+        for blk_ in range(blk0, blk1):
+            blk = _nonneg(blk_)
             b0 = b0 + adj_z_blk_in[s, blk, o0]
             b1 = b1 + adj_z_blk_in[s, blk, o1]
             b2 = b2 + adj_z_blk_in[s, blk, o2]
@@ -460,7 +467,8 @@ def dense_blk_bwd_weights_kernel(
     c31 = wp.cw_mul(zero, one)
     c32 = wp.cw_mul(zero, one)
     c33 = wp.cw_mul(zero, one)
-    for blk in range(blk0, blk1):  # values: adj_z h^T
+    for blk_ in range(blk0, blk1):  # values: adj_z h^T
+        blk = _nonneg(blk_)
         a0 = adj_z_blk_in[s, blk, o0]
         a1 = adj_z_blk_in[s, blk, o1]
         a2 = adj_z_blk_in[s, blk, o2]
@@ -485,8 +493,10 @@ def dense_blk_bwd_weights_kernel(
         c31 = c31 + wp.cw_mul(a3, x1)
         c32 = c32 + wp.cw_mul(a3, x2)
         c33 = c33 + wp.cw_mul(a3, x3)
-    for blk in range(blk0, blk1):  # tangents: adj_jz jh^T
-        for k in range(n):
+    for blk_ in range(blk0, blk1):  # tangents: adj_jz jh^T
+        blk = _nonneg(blk_)
+        for k_ in range(n):
+            k = _nonneg(k_)
             a0 = adj_jz_blk_in[s, blk, k, o0]
             a1 = adj_jz_blk_in[s, blk, k, o1]
             a2 = adj_jz_blk_in[s, blk, k, o2]
@@ -563,7 +573,8 @@ def dense_blk_bwd_weights_strip_kernel(
     if ig * 8 >= adj_w_out.shape[2]:
         b0 = zero
         b1 = zero
-        for blk in range(blk0, blk1):
+        for blk_ in range(blk0, blk1):
+            blk = _nonneg(blk_)
             b0 = b0 + adj_z_blk_in[s, blk, o0]
             b1 = b1 + adj_z_blk_in[s, blk, o1]
         wp.atomic_add(adj_b_out, s, o0, wp.dot(b0, one))
@@ -573,7 +584,8 @@ def dense_blk_bwd_weights_strip_kernel(
         i0 = ig * 8
         c0, c1, c2, c3, c4, c5, c6, c7 = _zeros8(zero)
         e0, e1, e2, e3, e4, e5, e6, e7 = _zeros8(zero)
-        for blk in range(blk0, blk1):
+        for blk_ in range(blk0, blk1):
+            blk = _nonneg(blk_)
             a0 = adj_z_blk_in[s, blk, o0]
             a1 = adj_z_blk_in[s, blk, o1]
             x = h_blk_in[s, blk, i0]
@@ -600,7 +612,8 @@ def dense_blk_bwd_weights_strip_kernel(
             x = h_blk_in[s, blk, i0 + 7]
             c7 = c7 + wp.cw_mul(a0, x)
             e7 = e7 + wp.cw_mul(a1, x)
-            for k in range(n):
+            for k_ in range(n):
+                k = _nonneg(k_)
                 a0 = adj_jz_blk_in[s, blk, k, o0]
                 a1 = adj_jz_blk_in[s, blk, k, o1]
                 x = jh_blk_in[s, blk, k, i0]
@@ -650,7 +663,8 @@ def pack_blk_kernel(
         if b < nb:
             v[lane] = z_in[s, b, r]
     z_blk_out[s, blk, r] = v
-    for k in range(n):
+    for k_ in range(n):
+        k = _nonneg(k_)
         v = zero
         for lane in range(wp.static(LANES)):
             b = blk * LANES + lane

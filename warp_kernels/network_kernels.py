@@ -44,6 +44,15 @@ LANES = 16  # states per lane vector in the network kernels (AVX-512: 16 float32
 
 # ----------------------------------------------------------------------------- scalar helpers
 @wp.func
+def _nonneg(i: int):
+    """``i``, known to the C++ compiler to be >= 0. Warp's array indexing wraps negative indices
+    (Python's ``a[-1]``): a sign test and an add per index that the compiler drops only where it can
+    prove the index non-negative, which it cannot for a ``range`` loop's variable. Indexing with
+    ``_nonneg(i)`` in an inner loop measured ~9 % off a whole RK4 step (n = 2, width 64)."""
+    return wp.max(i, 0)
+
+
+@wp.func
 def _softplus(x: Any):
     return softplus_fast(x)
 
@@ -223,7 +232,7 @@ def _dense_rows4_n2(
     c3 = one * w_in.dtype(0.0)
     n_in = w_in.shape[2]
     for i2 in range(n_in // 2):  # two inputs per trip: half the loop and index overhead per FMA
-        i = 2 * i2
+        i = _nonneg(2 * i2)
         hv = h_blk_in[s, blk, i]
         j0 = jh_blk_in[s, blk, 0, i]
         j1 = jh_blk_in[s, blk, 1, i]
@@ -380,7 +389,7 @@ def _dense_group_any(
     z6 = b_in[s, o6] * one
     z7 = b_in[s, o7] * one
     for i2 in range(n_in // 2):  # two inputs per trip (as _dense_rows4_n2)
-        i = 2 * i2
+        i = _nonneg(2 * i2)
         hv = h_blk_in[s, blk, i]
         z0 = z0 + w_in[s, o0, i] * hv
         z1 = z1 + w_in[s, o1, i] * hv
@@ -429,7 +438,7 @@ def _dense_group_any(
         a6 = wp.cw_mul(one, one) * w_in.dtype(0.0)
         a7 = wp.cw_mul(one, one) * w_in.dtype(0.0)
         for i2 in range(n_in // 2):
-            i = 2 * i2
+            i = _nonneg(2 * i2)
             jv = jh_blk_in[s, blk, k, i]
             a0 = a0 + w_in[s, o0, i] * jv
             a1 = a1 + w_in[s, o1, i] * jv

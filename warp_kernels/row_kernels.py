@@ -17,7 +17,8 @@ horizontal sum per column. Per-state scratch, column 0 the value and column 1 + 
 q_k: features ``x [S, B, 1 + n, n_in]``; hidden layers ``h0, h1 [S, B, 1 + n, G]`` lane vectors
 (``G = width / 16``). The head rows and their tangents are written in the layout of
 ``unpack_blk_kernel`` (with the cached ``L_ii`` and sigmoid rows), then ``_control_state`` runs on
-them. Forward only.
+them. Forward only. ``seed_mean_std_kernel`` reduces an all-seeds call over its seeds, in the same
+replay (an ensemble's tick).
 """
 
 from __future__ import annotations
@@ -29,7 +30,7 @@ import warp as wp
 from warp_kernels.cholesky import _chol_factor_h, _chol_solve_row, _pd_matrix
 from warp_kernels.hamiltonian_kernels import _ham_control_state
 from warp_kernels.kernels import _lag_decomposition_state, make_overloads
-from warp_kernels.network_kernels import CPU_FLAGS, LANES, _act_slope_vec, _sigmoid, _softplus
+from warp_kernels.network_kernels import CPU_FLAGS, LANES, _act_slope_vec, _nonneg, _sigmoid, _softplus
 
 wp.set_module_options({"enable_backward": False, "cpu_compiler_flags": CPU_FLAGS})
 
@@ -72,7 +73,8 @@ def _lag_control_state(
     alpha = hyper_in[0]
     eps = hyper_in[1]
     t = lz_in.dtype(0.0)
-    for i in range(n):  # T = 1/2 (|L^T qd|^2 + eps |qd|^2), L^T qd in row 0 (from _lag_setup)
+    for i_ in range(n):  # T = 1/2 (|L^T qd|^2 + eps |qd|^2), L^T qd in row 0 (from _lag_setup)
+        i = _nonneg(i_)
         u = vec_ws[s, b, 0, i]
         t = t + u * u + eps * qd_in[s, b, i] * qd_in[s, b, i]
         vec_ws[s, b, 6, i] = tau_in[s, b, i] - c_out[s, b, i] - g_out[s, b, i]
@@ -81,7 +83,8 @@ def _lag_control_state(
     _pd_matrix(lz_in, s, b, n, alpha, eps, h_out)
     _chol_factor_h(lz_in, s, b, n, alpha, eps, ch_ws)
     _chol_solve_row(ch_ws, s, b, n, vec_ws, 6)
-    for i in range(n):
+    for i_ in range(n):
+        i = _nonneg(i_)
         qdd_out[s, b, i] = vec_ws[s, b, 6, i]
 
 
@@ -178,7 +181,8 @@ def _row_features(
     n = q_in.shape[2]
     zero = q_in.dtype(0.0)
     f = int(0)  # noqa: UP018 (a typed, mutable Warp loop variable)
-    for j in range(n):
+    for j_ in range(n):
+        j = _nonneg(j_)
         qj = q_in[s, b, j]
         for k in range(n):
             x_ws[s, b, 1 + k, f] = zero
@@ -250,11 +254,13 @@ def _row_layer_narrow(
     multiply-adds over the columns of the transposed weights ``wt [S, in, G]``, CHUNK columns per
     weight load."""
     last = x_ws.shape[2] - 1
-    for g in range(h_blk_out.shape[3]):
+    for g_ in range(h_blk_out.shape[3]):
+        g = _nonneg(g_)
         da = b_blk_in[s, g]
         for c0 in range(0, last + 1, wp.static(CHUNK)):
             c1, c2, z0, z1, z2 = _row_chunk(c0, last, b_blk_in[s, g])
-            for i in range(wt_blk_in.shape[1]):
+            for i_ in range(wt_blk_in.shape[1]):
+                i = _nonneg(i_)
                 w = wt_blk_in[s, i, g]
                 z0 = z0 + x_ws[s, b, c0, i] * w
                 z1 = z1 + x_ws[s, b, c1, i] * w
@@ -277,11 +283,13 @@ def _row_layer_wide(
     weights ``wt [S, in, G]``: per input lane a broadcast multiply-add of the column block
     ``wt[s, i, g]`` into CHUNK column accumulators (one weight load for CHUNK columns)."""
     last = x_blk_in.shape[2] - 1
-    for g in range(h_blk_out.shape[3]):
+    for g_ in range(h_blk_out.shape[3]):
+        g = _nonneg(g_)
         da = b_blk_in[s, g]
         for c0 in range(0, last + 1, wp.static(CHUNK)):
             c1, c2, z0, z1, z2 = _row_chunk(c0, last, b_blk_in[s, g])
-            for j in range(x_blk_in.shape[3]):
+            for j_ in range(x_blk_in.shape[3]):
+                j = _nonneg(j_)
                 x0 = x_blk_in[s, b, c0, j]
                 x1 = x_blk_in[s, b, c1, j]
                 x2 = x_blk_in[s, b, c2, j]
@@ -315,7 +323,8 @@ def _row_head(
     of W (in / 16 lane vectors) against CHUNK columns at a time, lane-wise, one horizontal sum per
     column at the end."""
     last = x_blk_in.shape[2] - 1
-    for r in range(w_blk_in.shape[1]):
+    for r_ in range(w_blk_in.shape[1]):
+        r = _nonneg(r_)
         for c0 in range(0, last + 1, wp.static(CHUNK)):
             c1 = wp.min(c0 + 1, last)
             c2 = wp.min(c0 + 2, last)
@@ -323,7 +332,8 @@ def _row_head(
             a0 = wp.cw_mul(w, x_blk_in[s, b, c0, 0])
             a1 = wp.cw_mul(w, x_blk_in[s, b, c1, 0])
             a2 = wp.cw_mul(w, x_blk_in[s, b, c2, 0])
-            for j in range(1, w_blk_in.shape[2]):
+            for j_ in range(1, w_blk_in.shape[2]):
+                j = _nonneg(j_)
                 w = w_blk_in[s, r, j]
                 a0 = a0 + wp.cw_mul(w, x_blk_in[s, b, c0, j])
                 a1 = a1 + wp.cw_mul(w, x_blk_in[s, b, c1, j])
@@ -366,7 +376,8 @@ def _row_network(
     _row_head(s, b, wh_blk_in, bh_in, h1_blk_ws, head_out, jhead_out)
     rows = jhead_out.shape[3]
     alpha = hyper_in[0]
-    for i in range(n_diag):
+    for i_ in range(n_diag):
+        i = _nonneg(i_)
         x = head_out[s, b, i] + alpha
         head_out[s, b, rows + i] = _softplus(x) + hyper_in[1]
         head_out[s, b, rows + n_diag + i] = _sigmoid(x)
@@ -448,11 +459,38 @@ def row_weights_kernel(
     single-state kernels read them as ``[S, in, out / 16]`` lane vectors); thread (s, i) writes input
     column i of both (w0's only while i < its input count)."""
     s, i = wp.tid()
-    for o in range(w1_in.shape[1]):
+    for o_ in range(w1_in.shape[1]):
+        o = _nonneg(o_)
         w1t_out[s, i, o] = w1_in[s, o, i]
     if i < w0t_out.shape[1]:
-        for o in range(w0_in.shape[1]):
+        for o_ in range(w0_in.shape[1]):
+            o = _nonneg(o_)
             w0t_out[s, i, o] = w0_in[s, o, i]
 
 
-OVERLOADS = make_overloads((control_kernel, row_control_kernel, row_weights_kernel))
+@wp.kernel
+def seed_mean_std_kernel(
+    x_in: wp.array(dtype=Any),
+    first_in: wp.array(dtype=wp.int32),
+    stride_in: wp.array(dtype=wp.int32),
+    n_seeds: int,
+    stats_out: wp.array(dtype=Any),
+):
+    """An ensemble's tick (``recorded_control(seed_stats=True)``): over the seeds of a seed-stacked
+    buffer, element j's mean (stats_out[j]) and population std (stats_out[M + j], M = len(first_in));
+    seed k's value is x[first[j] + k stride[j]]. Thread per j."""
+    j = wp.tid()
+    m = first_in.shape[0]
+    acc = x_in.dtype(0.0)
+    for k in range(n_seeds):
+        acc += x_in[first_in[j] + k * stride_in[j]]
+    mean = acc / x_in.dtype(n_seeds)
+    var = x_in.dtype(0.0)
+    for k in range(n_seeds):
+        d = x_in[first_in[j] + k * stride_in[j]] - mean
+        var += d * d
+    stats_out[j] = mean
+    stats_out[m + j] = wp.sqrt(var / x_in.dtype(n_seeds))
+
+
+OVERLOADS = make_overloads((control_kernel, row_control_kernel, row_weights_kernel, seed_mean_std_kernel))
