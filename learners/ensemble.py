@@ -33,7 +33,7 @@ from learners.metrics import (
     summarize,
 )
 from learners.models.base import StackedModel
-from sim.protocol import batched_terms_at
+from sim.protocol import batched_terms_at, kinetic_energy_at
 
 
 def ensemble_stats(pred: dict[str, np.ndarray]) -> dict[str, dict[str, np.ndarray]]:
@@ -261,13 +261,7 @@ class EnsembleDynamics:
         b = self._tau_uncertainty(stats)
         k = 5 * n
         h = [stats[k + i * n : k + i * n + n] for i in range(n)]
-        t = 0.0
-        for i in range(n):
-            row, acc = h[i], 0.0
-            for j in range(n):
-                acc += row[j] * qd_energy[j]
-            t += qd_energy[i] * acc
-        return h, b, 0.5 * t, stats[k + n * n + 1]
+        return h, b, kinetic_energy_at(h, qd_energy), stats[k + n * n + 1]
 
 
 def uncertainty_threshold(ensemble: EnsembleDynamics, arrays: dict[str, np.ndarray], quantile: float = 0.99):

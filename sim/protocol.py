@@ -45,6 +45,18 @@ class DynamicsModel(Protocol):
 # functions below use them where they exist and compose the batched protocol otherwise.
 
 
+def kinetic_energy_at(h: Sequence[Sequence[float]], qd: Sequence[float]) -> float:
+    """``1/2 qd^T H qd`` (J) for one state's ``H`` rows (n floats each) and ``qd`` (n floats), in plain
+    Python loops (a tick's few numbers: generator expressions and ``zip`` cost microseconds here)."""
+    t = 0.0
+    for i in range(len(qd)):
+        row, acc = h[i], 0.0
+        for j in range(len(qd)):
+            acc += row[j] * qd[j]
+        t += qd[i] * acc
+    return 0.5 * t
+
+
 def inverse_at(model: DynamicsModel, q: list[float], qd: list[float], qdd: list[float]) -> list[float]:
     """``tau`` (n floats) at one state (n floats each): ``model.inverse_at`` if the model has it, else
     :func:`batched_inverse_at`."""

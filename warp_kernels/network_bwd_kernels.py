@@ -203,6 +203,37 @@ def _act_adj_n2(
         adj_z_blk_out[s, blk, i] = wp.cw_mul(d, u) + wp.cw_mul(dd, t)
 
 
+@wp.func
+def _fma_output_n2(
+    s: int,
+    blk: int,
+    o: int,
+    i0: int,
+    i1: int,
+    i2: int,
+    i3: int,
+    w_in: wp.array3d(dtype=Any),
+    adj_z_blk_in: wp.array3d(dtype=Any),
+    adj_jz_blk_in: wp.array4d(dtype=Any),
+    u0: Any, u1: Any, u2: Any, u3: Any, a0: Any, a1: Any, a2: Any, a3: Any,
+    c0: Any, c1: Any, c2: Any, c3: Any,
+):  # fmt: skip
+    """Output o's multiply-adds into inputs i0..i3 of W^T adj_z (u) and of both W^T adj_jz_k (a, c):
+    each loaded weight feeds three FMAs."""
+    g = adj_z_blk_in[s, blk, o]
+    t0 = adj_jz_blk_in[s, blk, 0, o]
+    t1 = adj_jz_blk_in[s, blk, 1, o]
+    w0 = w_in[s, o, i0]
+    w1 = w_in[s, o, i1]
+    w2 = w_in[s, o, i2]
+    w3 = w_in[s, o, i3]
+    return (
+        u0 + w0 * g, u1 + w1 * g, u2 + w2 * g, u3 + w3 * g,
+        a0 + w0 * t0, a1 + w1 * t0, a2 + w2 * t0, a3 + w3 * t0,
+        c0 + w0 * t1, c1 + w1 * t1, c2 + w2 * t1, c3 + w3 * t1,
+    )  # fmt: skip
+
+
 @wp.kernel
 def dense_act_blk_bwd_input_n2_kernel(
     w_in: wp.array3d(dtype=Any),
@@ -239,66 +270,19 @@ def dense_act_blk_bwd_input_n2_kernel(
     n_out = w_in.shape[1]
     for o2 in range(n_out // 2):  # two outputs per trip: half the loop and index overhead per FMA
         o = _nonneg(2 * o2)
-        g = adj_z_blk_in[s, blk, o]
-        t0 = adj_jz_blk_in[s, blk, 0, o]
-        t1 = adj_jz_blk_in[s, blk, 1, o]
-        w0 = w_in[s, o, i0]
-        w1 = w_in[s, o, i1]
-        w2 = w_in[s, o, i2]
-        w3 = w_in[s, o, i3]
-        u0 = u0 + w0 * g
-        u1 = u1 + w1 * g
-        u2 = u2 + w2 * g
-        u3 = u3 + w3 * g
-        a0 = a0 + w0 * t0
-        a1 = a1 + w1 * t0
-        a2 = a2 + w2 * t0
-        a3 = a3 + w3 * t0
-        c0 = c0 + w0 * t1
-        c1 = c1 + w1 * t1
-        c2 = c2 + w2 * t1
-        c3 = c3 + w3 * t1
-        o = o + 1
-        g = adj_z_blk_in[s, blk, o]
-        t0 = adj_jz_blk_in[s, blk, 0, o]
-        t1 = adj_jz_blk_in[s, blk, 1, o]
-        w0 = w_in[s, o, i0]
-        w1 = w_in[s, o, i1]
-        w2 = w_in[s, o, i2]
-        w3 = w_in[s, o, i3]
-        u0 = u0 + w0 * g
-        u1 = u1 + w1 * g
-        u2 = u2 + w2 * g
-        u3 = u3 + w3 * g
-        a0 = a0 + w0 * t0
-        a1 = a1 + w1 * t0
-        a2 = a2 + w2 * t0
-        a3 = a3 + w3 * t0
-        c0 = c0 + w0 * t1
-        c1 = c1 + w1 * t1
-        c2 = c2 + w2 * t1
-        c3 = c3 + w3 * t1
+        u0, u1, u2, u3, a0, a1, a2, a3, c0, c1, c2, c3 = _fma_output_n2(
+            s, blk, o, i0, i1, i2, i3, w_in, adj_z_blk_in, adj_jz_blk_in,
+            u0, u1, u2, u3, a0, a1, a2, a3, c0, c1, c2, c3,
+        )  # fmt: skip
+        u0, u1, u2, u3, a0, a1, a2, a3, c0, c1, c2, c3 = _fma_output_n2(
+            s, blk, o + 1, i0, i1, i2, i3, w_in, adj_z_blk_in, adj_jz_blk_in,
+            u0, u1, u2, u3, a0, a1, a2, a3, c0, c1, c2, c3,
+        )  # fmt: skip
     if n_out % 2 == 1:
-        o = n_out - 1
-        g = adj_z_blk_in[s, blk, o]
-        t0 = adj_jz_blk_in[s, blk, 0, o]
-        t1 = adj_jz_blk_in[s, blk, 1, o]
-        w0 = w_in[s, o, i0]
-        w1 = w_in[s, o, i1]
-        w2 = w_in[s, o, i2]
-        w3 = w_in[s, o, i3]
-        u0 = u0 + w0 * g
-        u1 = u1 + w1 * g
-        u2 = u2 + w2 * g
-        u3 = u3 + w3 * g
-        a0 = a0 + w0 * t0
-        a1 = a1 + w1 * t0
-        a2 = a2 + w2 * t0
-        a3 = a3 + w3 * t0
-        c0 = c0 + w0 * t1
-        c1 = c1 + w1 * t1
-        c2 = c2 + w2 * t1
-        c3 = c3 + w3 * t1
+        u0, u1, u2, u3, a0, a1, a2, a3, c0, c1, c2, c3 = _fma_output_n2(
+            s, blk, n_out - 1, i0, i1, i2, i3, w_in, adj_z_blk_in, adj_jz_blk_in,
+            u0, u1, u2, u3, a0, a1, a2, a3, c0, c1, c2, c3,
+        )  # fmt: skip
     _act_adj_n2(s, blk, i0, act_in, u0, a0, c0, z_blk_in, jz_blk_in, adj_z_blk_out, adj_jz_blk_out)
     _act_adj_n2(s, blk, i0 + 1, act_in, u1, a1, c1, z_blk_in, jz_blk_in, adj_z_blk_out, adj_jz_blk_out)
     _act_adj_n2(s, blk, i0 + 2, act_in, u2, a2, c2, z_blk_in, jz_blk_in, adj_z_blk_out, adj_jz_blk_out)

@@ -195,6 +195,37 @@ def _store_tangent(
 
 
 @wp.func
+def _fma_input_n2(
+    s: int,
+    blk: int,
+    i: int,
+    o0: int,
+    o1: int,
+    o2: int,
+    o3: int,
+    w_in: wp.array3d(dtype=Any),
+    h_blk_in: wp.array3d(dtype=Any),
+    jh_blk_in: wp.array4d(dtype=Any),
+    z0: Any, z1: Any, z2: Any, z3: Any, a0: Any, a1: Any, a2: Any, a3: Any,
+    c0: Any, c1: Any, c2: Any, c3: Any,
+):  # fmt: skip
+    """Input i's multiply-adds into rows o0..o3 of a two-tangent layer: the value (z) and both
+    tangent (a, c) accumulators; each loaded weight feeds three FMAs."""
+    hv = h_blk_in[s, blk, i]
+    j0 = jh_blk_in[s, blk, 0, i]
+    j1 = jh_blk_in[s, blk, 1, i]
+    w0 = w_in[s, o0, i]
+    w1 = w_in[s, o1, i]
+    w2 = w_in[s, o2, i]
+    w3 = w_in[s, o3, i]
+    return (
+        z0 + w0 * hv, z1 + w1 * hv, z2 + w2 * hv, z3 + w3 * hv,
+        a0 + w0 * j0, a1 + w1 * j0, a2 + w2 * j0, a3 + w3 * j0,
+        c0 + w0 * j1, c1 + w1 * j1, c2 + w2 * j1, c3 + w3 * j1,
+    )  # fmt: skip
+
+
+@wp.func
 def _dense_rows4_n2(
     s: int,
     blk: int,
@@ -233,66 +264,19 @@ def _dense_rows4_n2(
     n_in = w_in.shape[2]
     for i2 in range(n_in // 2):  # two inputs per trip: half the loop and index overhead per FMA
         i = _nonneg(2 * i2)
-        hv = h_blk_in[s, blk, i]
-        j0 = jh_blk_in[s, blk, 0, i]
-        j1 = jh_blk_in[s, blk, 1, i]
-        w0 = w_in[s, o0, i]
-        w1 = w_in[s, o1, i]
-        w2 = w_in[s, o2, i]
-        w3 = w_in[s, o3, i]
-        z0 = z0 + w0 * hv
-        z1 = z1 + w1 * hv
-        z2 = z2 + w2 * hv
-        z3 = z3 + w3 * hv
-        a0 = a0 + w0 * j0
-        a1 = a1 + w1 * j0
-        a2 = a2 + w2 * j0
-        a3 = a3 + w3 * j0
-        c0 = c0 + w0 * j1
-        c1 = c1 + w1 * j1
-        c2 = c2 + w2 * j1
-        c3 = c3 + w3 * j1
-        i = i + 1
-        hv = h_blk_in[s, blk, i]
-        j0 = jh_blk_in[s, blk, 0, i]
-        j1 = jh_blk_in[s, blk, 1, i]
-        w0 = w_in[s, o0, i]
-        w1 = w_in[s, o1, i]
-        w2 = w_in[s, o2, i]
-        w3 = w_in[s, o3, i]
-        z0 = z0 + w0 * hv
-        z1 = z1 + w1 * hv
-        z2 = z2 + w2 * hv
-        z3 = z3 + w3 * hv
-        a0 = a0 + w0 * j0
-        a1 = a1 + w1 * j0
-        a2 = a2 + w2 * j0
-        a3 = a3 + w3 * j0
-        c0 = c0 + w0 * j1
-        c1 = c1 + w1 * j1
-        c2 = c2 + w2 * j1
-        c3 = c3 + w3 * j1
+        z0, z1, z2, z3, a0, a1, a2, a3, c0, c1, c2, c3 = _fma_input_n2(
+            s, blk, i, o0, o1, o2, o3, w_in, h_blk_in, jh_blk_in,
+            z0, z1, z2, z3, a0, a1, a2, a3, c0, c1, c2, c3,
+        )  # fmt: skip
+        z0, z1, z2, z3, a0, a1, a2, a3, c0, c1, c2, c3 = _fma_input_n2(
+            s, blk, i + 1, o0, o1, o2, o3, w_in, h_blk_in, jh_blk_in,
+            z0, z1, z2, z3, a0, a1, a2, a3, c0, c1, c2, c3,
+        )  # fmt: skip
     if n_in % 2 == 1:
-        i = n_in - 1
-        hv = h_blk_in[s, blk, i]
-        j0 = jh_blk_in[s, blk, 0, i]
-        j1 = jh_blk_in[s, blk, 1, i]
-        w0 = w_in[s, o0, i]
-        w1 = w_in[s, o1, i]
-        w2 = w_in[s, o2, i]
-        w3 = w_in[s, o3, i]
-        z0 = z0 + w0 * hv
-        z1 = z1 + w1 * hv
-        z2 = z2 + w2 * hv
-        z3 = z3 + w3 * hv
-        a0 = a0 + w0 * j0
-        a1 = a1 + w1 * j0
-        a2 = a2 + w2 * j0
-        a3 = a3 + w3 * j0
-        c0 = c0 + w0 * j1
-        c1 = c1 + w1 * j1
-        c2 = c2 + w2 * j1
-        c3 = c3 + w3 * j1
+        z0, z1, z2, z3, a0, a1, a2, a3, c0, c1, c2, c3 = _fma_input_n2(
+            s, blk, n_in - 1, o0, o1, o2, o3, w_in, h_blk_in, jh_blk_in,
+            z0, z1, z2, z3, a0, a1, a2, a3, c0, c1, c2, c3,
+        )  # fmt: skip
     _store_row_n2(o0, z0, a0, c0, act_out, s, blk, rows, z_blk_out, jz_blk_out, h_blk_out, jh_blk_out)
     _store_row_n2(o0 + 1, z1, a1, c1, act_out, s, blk, rows, z_blk_out, jz_blk_out, h_blk_out, jh_blk_out)
     _store_row_n2(o0 + 2, z2, a2, c2, act_out, s, blk, rows, z_blk_out, jz_blk_out, h_blk_out, jh_blk_out)
@@ -352,6 +336,20 @@ def _dense_group(
 
 
 @wp.func
+def _fma_input8(
+    s: int, i: int, o0: int, o1: int, o2: int, o3: int, o4: int, o5: int, o6: int, o7: int,
+    w_in: wp.array3d(dtype=Any), x: Any,
+    z0: Any, z1: Any, z2: Any, z3: Any, z4: Any, z5: Any, z6: Any, z7: Any,
+):  # fmt: skip
+    """Input i's multiply-adds into eight rows' accumulators: z_r + W[o_r, i] x (x: input i's value or
+    one of its tangents, a lane vector)."""
+    return (
+        z0 + w_in[s, o0, i] * x, z1 + w_in[s, o1, i] * x, z2 + w_in[s, o2, i] * x, z3 + w_in[s, o3, i] * x,
+        z4 + w_in[s, o4, i] * x, z5 + w_in[s, o5, i] * x, z6 + w_in[s, o6, i] * x, z7 + w_in[s, o7, i] * x,
+    )  # fmt: skip
+
+
+@wp.func
 def _dense_group_any(
     s: int,
     blk: int,
@@ -390,36 +388,19 @@ def _dense_group_any(
     z7 = b_in[s, o7] * one
     for i2 in range(n_in // 2):  # two inputs per trip (as _dense_rows4_n2)
         i = _nonneg(2 * i2)
-        hv = h_blk_in[s, blk, i]
-        z0 = z0 + w_in[s, o0, i] * hv
-        z1 = z1 + w_in[s, o1, i] * hv
-        z2 = z2 + w_in[s, o2, i] * hv
-        z3 = z3 + w_in[s, o3, i] * hv
-        z4 = z4 + w_in[s, o4, i] * hv
-        z5 = z5 + w_in[s, o5, i] * hv
-        z6 = z6 + w_in[s, o6, i] * hv
-        z7 = z7 + w_in[s, o7, i] * hv
-        i = i + 1
-        hv = h_blk_in[s, blk, i]
-        z0 = z0 + w_in[s, o0, i] * hv
-        z1 = z1 + w_in[s, o1, i] * hv
-        z2 = z2 + w_in[s, o2, i] * hv
-        z3 = z3 + w_in[s, o3, i] * hv
-        z4 = z4 + w_in[s, o4, i] * hv
-        z5 = z5 + w_in[s, o5, i] * hv
-        z6 = z6 + w_in[s, o6, i] * hv
-        z7 = z7 + w_in[s, o7, i] * hv
+        z0, z1, z2, z3, z4, z5, z6, z7 = _fma_input8(
+            s, i, o0, o1, o2, o3, o4, o5, o6, o7, w_in, h_blk_in[s, blk, i],
+            z0, z1, z2, z3, z4, z5, z6, z7,
+        )  # fmt: skip
+        z0, z1, z2, z3, z4, z5, z6, z7 = _fma_input8(
+            s, i + 1, o0, o1, o2, o3, o4, o5, o6, o7, w_in, h_blk_in[s, blk, i + 1],
+            z0, z1, z2, z3, z4, z5, z6, z7,
+        )  # fmt: skip
     if n_in % 2 == 1:
-        i = n_in - 1
-        hv = h_blk_in[s, blk, i]
-        z0 = z0 + w_in[s, o0, i] * hv
-        z1 = z1 + w_in[s, o1, i] * hv
-        z2 = z2 + w_in[s, o2, i] * hv
-        z3 = z3 + w_in[s, o3, i] * hv
-        z4 = z4 + w_in[s, o4, i] * hv
-        z5 = z5 + w_in[s, o5, i] * hv
-        z6 = z6 + w_in[s, o6, i] * hv
-        z7 = z7 + w_in[s, o7, i] * hv
+        z0, z1, z2, z3, z4, z5, z6, z7 = _fma_input8(
+            s, n_in - 1, o0, o1, o2, o3, o4, o5, o6, o7, w_in, h_blk_in[s, blk, n_in - 1],
+            z0, z1, z2, z3, z4, z5, z6, z7,
+        )  # fmt: skip
     d0 = _store_value(o0, z0, act_out, s, blk, rows, z_blk_out, h_blk_out)
     d1 = _store_value(o0 + 1, z1, act_out, s, blk, rows, z_blk_out, h_blk_out)
     d2 = _store_value(o0 + 2, z2, act_out, s, blk, rows, z_blk_out, h_blk_out)
@@ -439,36 +420,19 @@ def _dense_group_any(
         a7 = wp.cw_mul(one, one) * w_in.dtype(0.0)
         for i2 in range(n_in // 2):
             i = _nonneg(2 * i2)
-            jv = jh_blk_in[s, blk, k, i]
-            a0 = a0 + w_in[s, o0, i] * jv
-            a1 = a1 + w_in[s, o1, i] * jv
-            a2 = a2 + w_in[s, o2, i] * jv
-            a3 = a3 + w_in[s, o3, i] * jv
-            a4 = a4 + w_in[s, o4, i] * jv
-            a5 = a5 + w_in[s, o5, i] * jv
-            a6 = a6 + w_in[s, o6, i] * jv
-            a7 = a7 + w_in[s, o7, i] * jv
-            i = i + 1
-            jv = jh_blk_in[s, blk, k, i]
-            a0 = a0 + w_in[s, o0, i] * jv
-            a1 = a1 + w_in[s, o1, i] * jv
-            a2 = a2 + w_in[s, o2, i] * jv
-            a3 = a3 + w_in[s, o3, i] * jv
-            a4 = a4 + w_in[s, o4, i] * jv
-            a5 = a5 + w_in[s, o5, i] * jv
-            a6 = a6 + w_in[s, o6, i] * jv
-            a7 = a7 + w_in[s, o7, i] * jv
+            a0, a1, a2, a3, a4, a5, a6, a7 = _fma_input8(
+                s, i, o0, o1, o2, o3, o4, o5, o6, o7, w_in, jh_blk_in[s, blk, k, i],
+                a0, a1, a2, a3, a4, a5, a6, a7,
+            )  # fmt: skip
+            a0, a1, a2, a3, a4, a5, a6, a7 = _fma_input8(
+                s, i + 1, o0, o1, o2, o3, o4, o5, o6, o7, w_in, jh_blk_in[s, blk, k, i + 1],
+                a0, a1, a2, a3, a4, a5, a6, a7,
+            )  # fmt: skip
         if n_in % 2 == 1:
-            i = n_in - 1
-            jv = jh_blk_in[s, blk, k, i]
-            a0 = a0 + w_in[s, o0, i] * jv
-            a1 = a1 + w_in[s, o1, i] * jv
-            a2 = a2 + w_in[s, o2, i] * jv
-            a3 = a3 + w_in[s, o3, i] * jv
-            a4 = a4 + w_in[s, o4, i] * jv
-            a5 = a5 + w_in[s, o5, i] * jv
-            a6 = a6 + w_in[s, o6, i] * jv
-            a7 = a7 + w_in[s, o7, i] * jv
+            a0, a1, a2, a3, a4, a5, a6, a7 = _fma_input8(
+                s, n_in - 1, o0, o1, o2, o3, o4, o5, o6, o7, w_in, jh_blk_in[s, blk, k, n_in - 1],
+                a0, a1, a2, a3, a4, a5, a6, a7,
+            )  # fmt: skip
         _store_tangent(o0, d0, a0, k, s, blk, rows, jz_blk_out, jh_blk_out)
         _store_tangent(o0 + 1, d1, a1, k, s, blk, rows, jz_blk_out, jh_blk_out)
         _store_tangent(o0 + 2, d2, a2, k, s, blk, rows, jz_blk_out, jh_blk_out)

@@ -36,7 +36,7 @@ from typing import Any
 import numpy as np
 
 from learners.errors import EnergyNotAvailableError, SingularHessianError
-from sim.protocol import batched_inverse_at, batched_terms_at, protocol_terms
+from sim.protocol import batched_inverse_at, batched_terms_at, kinetic_energy_at, protocol_terms
 
 MAX_CAPTURED_STATES = 16  # states per evaluation up to which WarpDynamics replays a captured call
 
@@ -377,16 +377,11 @@ class WarpDynamics:
         h = [out[k + i * n : k + i * n + n] for i in range(n)]
         if scale != 1.0:
             h = [[scale * x for x in row] for row in h]
-        t = 0.0
-        for i in range(n):
-            row, acc = h[i], 0.0
-            for j in range(n):
-                acc += row[j] * qd_energy[j]
-            t += qd_energy[i] * acc
+        t = kinetic_energy_at(h, qd_energy)
         if add is None and scale == 1.0:
-            return h, out[4 * n : k], 0.5 * t, out[-1]
+            return h, out[4 * n : k], t, out[-1]
         b = [scale * out[4 * n + i] + (0.0 if add is None else add[i]) for i in range(n)]
-        return h, b, 0.5 * t, scale * out[-1]
+        return h, b, t, scale * out[-1]
 
     def terms_batch(
         self, q: np.ndarray, qd: np.ndarray, qd_energy: np.ndarray
