@@ -12,6 +12,18 @@ from typing import Any
 import numpy as np
 import warp as wp
 
+from warp_kernels.errors import KernelShapeError
+
+
+def check_array(name: str, arr: Any, shape: tuple[int, ...], scalar: Any) -> None:
+    """Raise KernelShapeError unless ``arr`` is a wp.array of this shape and scalar type."""
+    if not isinstance(arr, wp.array):
+        raise KernelShapeError(f"{name} must be a wp.array, got {type(arr).__name__}")
+    if tuple(arr.shape) != tuple(shape):
+        raise KernelShapeError(f"{name} must have shape {tuple(shape)}, got {tuple(arr.shape)}")
+    if arr.dtype != scalar:
+        raise KernelShapeError(f"{name} must have dtype {scalar.__name__}, got {arr.dtype.__name__}")
+
 
 @dataclass
 class NetBuffers:

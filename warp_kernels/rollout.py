@@ -34,9 +34,10 @@ from typing import Any
 import warp as wp
 
 from warp_kernels import kernels as K
+from warp_kernels.buffers import check_array
 from warp_kernels.errors import KernelShapeError
 from warp_kernels.replay import capture_graph
-from warp_kernels.structured import StructuredModel, check_array
+from warp_kernels.structured import StructuredModel
 
 METHODS = ("rk4", "euler", "symplectic_euler")
 TAPE_MAX_BYTES = 2 << 30  # largest network-pass tape rollout(tape=True) keeps (bytes)

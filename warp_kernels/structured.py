@@ -27,6 +27,7 @@ from warp_kernels.buffers import (
     RecordedCall,
     RowWorkspace,
     Workspace,
+    check_array,
     one_buffer,
     seed_stats_args,
 )
@@ -37,16 +38,6 @@ from warp_kernels.spec import MLPSpec, head_size, net_names, param_shapes
 KINDS = ("lagrangian", "hamiltonian")
 _ACT_CODE = {"softplus": NK.ACT_SOFTPLUS, "tanh": NK.ACT_TANH}
 _SCALARS = {np.dtype(np.float32): wp.float32, np.dtype(np.float64): wp.float64}
-
-
-def check_array(name: str, arr: Any, shape: tuple[int, ...], scalar: Any) -> None:
-    """Raise KernelShapeError unless ``arr`` is a wp.array of this shape and scalar type."""
-    if not isinstance(arr, wp.array):
-        raise KernelShapeError(f"{name} must be a wp.array, got {type(arr).__name__}")
-    if tuple(arr.shape) != tuple(shape):
-        raise KernelShapeError(f"{name} must have shape {tuple(shape)}, got {tuple(arr.shape)}")
-    if arr.dtype != scalar:
-        raise KernelShapeError(f"{name} must have dtype {scalar.__name__}, got {arr.dtype.__name__}")
 
 
 class StructuredModel:
@@ -158,12 +149,10 @@ class StructuredModel:
         self, n_states: int = 1, seed: int | None = None, seed_stats: bool = False
     ) -> ControlCall:
         """Capture ``control`` on fixed buffers: everything a controller needs per tick in one replay.
-
-        ``seed``: evaluate that seed alone (buffers ``[1, n_states, ...]``, on ``seed_model(seed)``),
-        or every seed (None, ``[S, n_states, ...]``: ensembles). ``seed_stats`` (every seed, S >= 2):
-        the same replay also reduces the outputs over the seeds (``ControlCall.seed_stats``: their
-        mean and std, one launch). Write ``q, qd, qdd, tau``, call ``.run()``, read the outputs (see
-        ControlCall). The weights are read at each run."""
+        ``seed``: that seed alone (buffers ``[1, n_states, ...]``, on ``seed_model(seed)``), or every
+        seed (None, ``[S, n_states, ...]``); ``seed_stats`` (every seed, S >= 2): the replay also
+        reduces the outputs over the seeds (``ControlCall.seed_stats``). Write ``q, qd, qdd, tau``,
+        ``.run()``, read the outputs (see ControlCall). The weights are read at each run."""
         model = self if seed is None else self.seed_model(seed)
         s, b, n = model.n_seeds, int(n_states), self.n_dof
         if seed_stats and (seed is not None or s < 2):
