@@ -245,6 +245,25 @@ class TreeSysIdDynamics:
     def energy(self, q, qd):
         return self.base.energy(q, qd)
 
+    def terms_batch(self, q, qd, qd_energy):
+        """:func:`sim.protocol.batched_terms`: the base model's ``(H, c + g + D qd, T, V)`` with the
+        Coulomb term added to b (one evaluation)."""
+        h, b, t, v = self.base.terms_batch(q, qd, qd_energy)
+        return h, b + self.friction(np.asarray(qd, dtype=np.float64)), t, v
+
+    def terms_at(self, q: list[float], qd: list[float], qd_energy: list[float]):
+        """:func:`sim.protocol.terms_at`: :meth:`terms_batch` at one state (the base model's
+        single-state call; the Coulomb term by its batched law at B = 1: the same bits)."""
+        h, b, t, v = self.base.terms_at(q, qd, qd_energy)
+        f = self.friction(np.array([qd], dtype=np.float64))[0].tolist()
+        return h, [bi + fi for bi, fi in zip(b, f, strict=True)], t, v
+
+    def inverse_at(self, q: list[float], qd: list[float], qdd: list[float]) -> list[float]:
+        """``tau`` (n floats) at one state: the base model's single-state call plus the Coulomb term
+        (its batched law at B = 1, so one state and a fleet's batch give the same numbers)."""
+        f = self.friction(np.array([qd], dtype=np.float64))[0].tolist()
+        return [t + fi for t, fi in zip(self.base.inverse_at(q, qd, qdd), f, strict=True)]
+
 
 def _np(x) -> np.ndarray:
     return (

@@ -57,6 +57,20 @@ def kinetic_energy_at(h: Sequence[Sequence[float]], qd: Sequence[float]) -> floa
     return 0.5 * t
 
 
+def kinetic_energy_batch(h: np.ndarray, qd: np.ndarray) -> np.ndarray:
+    """:func:`kinetic_energy_at` at B states, ``h [B, n, n]``, ``qd [B, n]`` -> ``[B]`` (J): the same
+    operations in the same order, elementwise, so a state gives the same bits alone and in any batch
+    (an ``einsum``'s summation order depends on the batch size)."""
+    n = qd.shape[-1]
+    t = np.zeros(qd.shape[:-1])
+    for i in range(n):
+        acc = np.zeros(qd.shape[:-1])
+        for j in range(n):
+            acc = acc + h[..., i, j] * qd[..., j]
+        t = t + qd[..., i] * acc
+    return 0.5 * t
+
+
 def inverse_at(model: DynamicsModel, q: list[float], qd: list[float], qdd: list[float]) -> list[float]:
     """``tau`` (n floats) at one state (n floats each): ``model.inverse_at`` if the model has it, else
     :func:`batched_inverse_at`."""
@@ -86,8 +100,9 @@ def terms_at(
 def batched_terms_at(
     model: DynamicsModel, q: list[float], qd: list[float], qd_energy: list[float]
 ) -> tuple[list[list[float]], list[float], float, float]:
-    """:func:`terms_at` by the batched protocol (:func:`protocol_terms` at one state)."""
-    a, b, t, v = protocol_terms(model, np.array([q]), np.array([qd]), np.array([qd_energy]))
+    """:func:`terms_at` by the batched protocol at one state (:func:`batched_terms`: the model's
+    ``terms_batch`` where it has one, so one state and a fleet's batch give the same numbers)."""
+    a, b, t, v = batched_terms(model, np.array([q]), np.array([qd]), np.array([qd_energy]))
     return a[0].tolist(), b[0].tolist(), float(t[0]), float(v[0])
 
 

@@ -257,12 +257,49 @@ class RigidBodyModel:
 
     def energy(self, q: Array, qd: Array) -> tuple[Array, Array]:
         """Kinetic T and potential V (J), each ``[B]`` (V with Newton's zero)."""
-        q, qd = self._check(q, qd)
+        return self._energy(*self._check(q, qd))
+
+    def _energy(self, q: Array, qd: Array) -> tuple[Array, Array]:
         if self._small(q):
             one = self._one()
             rows = [one.energy1(a, b) for a, b in zip(q.tolist(), qd.tolist(), strict=True)]
             return np.array([r[0] for r in rows]), np.array([r[1] for r in rows])
         return energy(self.tree, self.theta, q, qd)
+
+    @cached_property
+    def _damping(self) -> Array:
+        return self.damping
+
+    def terms_batch(self, q: Array, qd: Array, qd_energy: Array) -> tuple[Array, Array, Array, Array]:
+        """:func:`sim.protocol.batched_terms` in one H / c / g evaluation and one energy evaluation:
+        ``(H [B, n, n], b = c + g + D qd [B, n], T(q, qd_energy) [B], V [B])``, the inverse model
+        ``tau = H qdd + b``; the same kernels at one state as at many, so a fleet's batch and one
+        episode's state give the same numbers."""
+        q, qd = self._check(q, qd)
+        qe = check_batch("qd_energy", qd_energy, self.n_dof, like=q)
+        h, c, g = self._terms(q, qd)
+        t, v = self._energy(q, qe)
+        return h, c + g + qd * self._damping, t, v
+
+    def terms_at(
+        self, q: list[float], qd: list[float], qd_energy: list[float]
+    ) -> tuple[list[list[float]], list[float], float, float]:
+        """:func:`sim.protocol.terms_at`: :meth:`terms_batch` at one state on floats (the recorded
+        single-state launches of the same kernels, b's sum in the same order: the same bits)."""
+        one = self._one()
+        h, c, g = (x.tolist() for x in one.terms1(q, qd))
+        t, v = one.energy1(q, qd_energy)
+        b = [ci + gi + vi * di for ci, gi, vi, di in zip(c, g, qd, self._damping_list, strict=True)]
+        return h, b, t, v
+
+    @cached_property
+    def _damping_list(self) -> list[float]:
+        return self._damping.tolist()
+
+    def inverse_at(self, q: list[float], qd: list[float], qdd: list[float]) -> list[float]:
+        """``tau`` (n floats) at one state (:func:`sim.protocol.inverse_at`): the recorded single-state
+        launch of :meth:`inverse`'s kernel, without the batch checks."""
+        return self._one().inverse1(q, qd, qdd)
 
 
 _TREES: dict[int, tuple[object, dict[bool, KinematicTree]]] = {}  # id(spec) -> (spec, trees)

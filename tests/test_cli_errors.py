@@ -70,6 +70,7 @@ def test_failed_record_leaves_the_existing_recording_untouched(tmp_path, capsys,
 
 
 FAILING_FACTORY = """
+FAST_PATHS = ("terms_at", "terms_batch", "inverse_at")
 from sim.errors import NonFiniteError
 
 
@@ -80,7 +81,9 @@ class FailingModel:
         self.inner, self.calls = system.analytic(), 0
         self.n_dof = self.inner.n_dof
 
-    def __getattr__(self, name):
+    def __getattr__(self, name):  # the protocol's methods; not the closed form's own fast paths, which
+        if name in FAST_PATHS:  # would evaluate it without this wrapper's inverse
+            raise AttributeError(name)
         return getattr(self.inner, name)
 
     def inverse(self, q, qd, qdd):
@@ -343,6 +346,7 @@ def test_rollout_substeps_zero(capsys, tiny):
 
 
 INTERRUPTING_FACTORY = """
+FAST_PATHS = ("terms_at", "terms_batch", "inverse_at")
 class InterruptedModel:
     '''The closed-form model; the user presses Ctrl-C at call {after} (Python's SIGINT handler raises
     KeyboardInterrupt in the main thread: raised here directly, as a test worker may ignore SIGINT).'''
@@ -351,7 +355,9 @@ class InterruptedModel:
         self.inner, self.calls = system.analytic(), 0
         self.n_dof = self.inner.n_dof
 
-    def __getattr__(self, name):
+    def __getattr__(self, name):  # the protocol's methods; not the closed form's own fast paths, which
+        if name in FAST_PATHS:  # would evaluate it without this wrapper's inverse
+            raise AttributeError(name)
         return getattr(self.inner, name)
 
     def inverse(self, q, qd, qdd):
@@ -394,6 +400,7 @@ def test_argument_parse_errors_are_one_line(capsys):
 
 
 SLOW_FACTORY = """
+FAST_PATHS = ("terms_at", "terms_batch", "inverse_at")
 import time
 
 
@@ -404,7 +411,9 @@ class SlowModel:
         self.inner = system.analytic()
         self.n_dof = self.inner.n_dof
 
-    def __getattr__(self, name):
+    def __getattr__(self, name):  # the protocol's methods; not the closed form's own fast paths, which
+        if name in FAST_PATHS:  # would evaluate it without this wrapper's inverse
+            raise AttributeError(name)
         return getattr(self.inner, name)
 
     def inverse(self, q, qd, qdd):

@@ -36,7 +36,13 @@ from typing import Any
 import numpy as np
 
 from learners.errors import EnergyNotAvailableError, SingularHessianError
-from sim.protocol import batched_inverse_at, batched_terms_at, kinetic_energy_at, protocol_terms
+from sim.protocol import (
+    batched_inverse_at,
+    batched_terms_at,
+    kinetic_energy_at,
+    kinetic_energy_batch,
+    protocol_terms,
+)
 
 MAX_CAPTURED_STATES = 16  # states per evaluation up to which WarpDynamics replays a captured call
 
@@ -49,20 +55,26 @@ def _f64(x: Any) -> np.ndarray:
 
 
 def _act(name: str, a: np.ndarray, order: int = 0):
-    """``sigma(a)`` (order 0) or ``(sigma, sigma', sigma'')`` of :func:`learners.nets.activation_derivs`."""
+    """``sigma(a)`` (order 0: the value alone, a forward pass's) or ``(sigma, sigma', sigma'')`` of
+    :func:`learners.nets.activation_derivs`."""
     if name == "tanh":
         y = np.tanh(a)
+    elif name == "softplus":
+        y = np.logaddexp(a, 0.0)
+    else:  # sigmoid
+        y = 0.5 * (1.0 + np.tanh(0.5 * a))
+    if order == 0:
+        return y
+    if name == "tanh":
         d1 = 1.0 - y * y
         d2 = -2.0 * y * d1
     elif name == "softplus":
-        y = np.logaddexp(a, 0.0)
         d1 = 0.5 * (1.0 + np.tanh(0.5 * a))
         d2 = d1 * (1.0 - d1)
-    else:  # sigmoid
-        y = 0.5 * (1.0 + np.tanh(0.5 * a))
+    else:
         d1 = y * (1.0 - y)
         d2 = d1 * (1.0 - 2.0 * y)
-    return y if order == 0 else (y, d1, d2)
+    return y, d1, d2
 
 
 class NumpyMLP:
@@ -392,8 +404,7 @@ class WarpDynamics:
             raise ValueError("terms_batch needs one seed: use model.dynamics(k)")
         out = self._run(self._states(q), self._states(qd), None, None)
         h = np.array(out[5][0])
-        qe = np.asarray(qd_energy, dtype=np.float64)
-        t = 0.5 * np.einsum("bi,bij,bj->b", qe, h, qe)
+        t = kinetic_energy_batch(h, np.asarray(qd_energy, dtype=np.float64))  # terms_at's T, elementwise
         return h, np.array(out[4][0]), t, np.array(out[7][0])
 
     # ---- DynamicsModel -----------------------------------------------------------------------
