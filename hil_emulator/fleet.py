@@ -16,7 +16,7 @@ episodes at once:
 4. **safety** -- position / velocity (/ command) limits; a stopped episode is frozen and keeps its
    reason;
 5. **plant** -- ``substeps`` RK4 steps of the batched float64 Warp tree kernel
-   (:func:`warp_kernels.tree_dynamics.TreeDynamics.rk4_step`, one parameter row per episode), the
+   (:func:`warp_kernels.tree_launcher.TreeDynamics.rk4_step`, one parameter row per episode), the
    motor law and Karnopp stick-slip friction (:meth:`FleetHardware.friction_step`) per substep.
 
 The controller's clock is virtual with a fixed modelled latency under the deadline (the

@@ -30,7 +30,7 @@ from sim.rigid_body import RigidBodyModel
 
 class _GenericStepper:
     """RK4 through any DynamicsModel at batch size 1 (``sim.integrate.rk4_step``); the interface of
-    :class:`warp_kernels.tree_dynamics.SingleStateTree` that the plant and the friction use."""
+    :class:`warp_kernels.tree_launcher.SingleStateTree` that the plant and the friction use."""
 
     def __init__(self, model):
         self.model = model

@@ -39,10 +39,10 @@ _LAUNCHERS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 
 
 def launcher(tree: KinematicTree):
-    """The (cached per tree) :class:`warp_kernels.tree_dynamics.TreeDynamics` of ``tree``."""
+    """The (cached per tree) :class:`warp_kernels.tree_launcher.TreeDynamics` of ``tree``."""
     dyn = _LAUNCHERS.get(tree)
     if dyn is None:
-        from warp_kernels.tree_dynamics import TreeDynamics
+        from warp_kernels.tree_launcher import TreeDynamics
 
         c = tree.pose_constants
         s_w, s_v = tree.motion_subspace
@@ -195,7 +195,7 @@ class RigidBodyModel:
         return launcher(self.tree).params(self.theta)
 
     def single_state(self):
-        """A new one-state evaluator (:class:`warp_kernels.tree_dynamics.SingleStateTree`: ``rk4``,
+        """A new one-state evaluator (:class:`warp_kernels.tree_launcher.SingleStateTree`: ``rk4``,
         ``forward1``, ``minv1``, ``inverse1``, ``terms1``, ``energy1`` on sequences of n floats)."""
         return launcher(self.tree).single_state(self._theta_wp)
 

@@ -27,22 +27,14 @@ H with the composite rigid body algorithm (CRBA), and solves
 ``tree_rk4_step_kernel`` runs one classical RK4 step of ``(q, qd)' = (qd, qdd)`` with tau held (the
 stages of ``sim.integrate.rk4_step``). Energy: T from the body twists plus ``1/2 a qd^2`` of the
 armature, ``V = -sum_i g . (m_i p_i + R_i h_i)``. Scratch per state lives in a :class:`TreeWork`.
-:class:`TreeDynamics` is the launcher; :meth:`TreeDynamics.single_state` gives fixed B = 1 buffers
-whose launches are recorded once and replayed directly (:mod:`warp_kernels.replay`, on any thread)
-without Python argument packing.
+The launchers live in :mod:`warp_kernels.tree_launcher`.
 """
 
 from __future__ import annotations
 
-import ctypes
-import math
-from collections.abc import Callable, Sequence
-
-import numpy as np
 import warp as wp
 
-from warp_kernels.errors import KernelShapeError
-from warp_kernels.replay import DirectReplay, LaunchRecorder
+from warp_kernels.network_kernels import _nonneg
 
 # forward only; Warp's default CPU flags (the network modules' aggressive inlining runs no faster here and
 # compiles slower)
@@ -113,10 +105,11 @@ def _param_row(theta: wp.array2d(dtype=wp.float64), b: int) -> int:
 def _poses(tr: TreeArrays, ws: TreeWork, b: int):
     """Joint poses R, r of every body at q = vec[b, ROW_Q]."""
     one = wp.float64(1.0)
-    for j in range(tr.parent.shape[0]):
+    for j_ in range(tr.parent.shape[0]):
+        j = _nonneg(j_)
         R = tr.rot_a[j]
         r = tr.t_p[j]
-        d = tr.dof[j]
+        d = _nonneg(tr.dof[j])  # a moving joint's DoF (kind checked next)
         if tr.kind[j] == REVOLUTE:
             x = ws.vec[b, ROW_Q, d]
             R = R + wp.sin(x) * tr.rot_b[j] + (one - wp.cos(x)) * tr.rot_c[j]
@@ -144,7 +137,8 @@ def _motion_pass(tr: TreeArrays, ws: TreeWork, b: int, with_velocity: int, with_
     base_a = wp.vec3d()
     if with_gravity != 0:
         base_a = -tr.gravity
-    for j in range(tr.parent.shape[0]):
+    for j_ in range(tr.parent.shape[0]):
+        j = _nonneg(j_)
         p = tr.parent[j]
         d = tr.dof[j]
         R = ws.R[b, j]
@@ -202,7 +196,8 @@ def _rnea(
     vec[b, ROW_V] (used if with_velocity) and acceleration vec[b, ROW_A], into vec[b, ROW_T]."""
     _motion_pass(tr, ws, b, with_velocity, with_gravity)
     nb = tr.parent.shape[0]
-    for j in range(nb):
+    for j_ in range(nb):
+        j = _nonneg(j_)
         k = PARAMS_PER_BODY * tr.body[j]
         h = wp.vec3d(theta[m, k + 1], theta[m, k + 2], theta[m, k + 3])
         n, f = _wrench(
@@ -210,8 +205,9 @@ def _rnea(
         )
         ws.fn[b, j] = n
         ws.ff[b, j] = f
-    for jj in range(nb):
-        j = nb - 1 - jj
+    for jj_ in range(nb):
+        jj = _nonneg(jj_)
+        j = _nonneg(nb - 1 - jj)
         nj = ws.fn[b, j]
         fj = ws.ff[b, j]
         d = tr.dof[j]
@@ -233,13 +229,15 @@ def _crba(tr: TreeArrays, ws: TreeWork, theta: wp.array2d(dtype=wp.float64), b: 
     the cross-product matrix, ``-[a][b] = (a . b) 1 - b a^T``); then ``H_ij = S_j . (X* F_i)`` with
     ``F_i = I^c_i S_i`` carried up the ancestors of i."""
     nb = tr.parent.shape[0]
-    for j in range(nb):
+    for j_ in range(nb):
+        j = _nonneg(j_)
         k = PARAMS_PER_BODY * tr.body[j]
         ws.cm[b, j] = theta[m, k]
         ws.ch[b, j] = wp.vec3d(theta[m, k + 1], theta[m, k + 2], theta[m, k + 3])
         ws.cI[b, j] = _body_inertia(theta, m, k)
-    for jj in range(nb):
-        j = nb - 1 - jj
+    for jj_ in range(nb):
+        jj = _nonneg(jj_)
+        j = _nonneg(nb - 1 - jj)
         p = tr.parent[j]
         if p >= 0:
             R = ws.R[b, j]
@@ -254,10 +252,13 @@ def _crba(tr: TreeArrays, ws: TreeWork, theta: wp.array2d(dtype=wp.float64), b: 
             ws.ch[b, p] = ws.ch[b, p] + h + mass * r
             ws.cI[b, p] = ws.cI[b, p] + inertia
     k_arm = PARAMS_PER_BODY * nb
-    for i in range(n):
-        for k in range(n):
+    for i_ in range(n):
+        i = _nonneg(i_)
+        for k_ in range(n):
+            k = _nonneg(k_)
             ws.H[b, i, k] = wp.float64(0.0)
-    for i in range(nb):
+    for i_ in range(nb):
+        i = _nonneg(i_)
         di = tr.dof[i]
         if di >= 0:
             sw = tr.s_w[i]
@@ -288,7 +289,8 @@ def _forward_at(tr: TreeArrays, ws: TreeWork, theta: wp.array2d(dtype=wp.float64
     _poses(tr, ws, b)
     _fill(ws, b, ROW_A, n, wp.float64(0.0))
     _rnea(tr, ws, theta, b, m, 1, 1)
-    for i in range(n):
+    for i_ in range(n):
+        i = _nonneg(i_)
         damp = theta[m, k_arm + n + i]
         ws.vec[b, ROW_RHS, i] = ws.vec[b, ROW_RHS, i] - ws.vec[b, ROW_T, i] - damp * ws.vec[b, ROW_V, i]
     _crba(tr, ws, theta, b, m, n)
@@ -299,15 +301,19 @@ def _forward_at(tr: TreeArrays, ws: TreeWork, theta: wp.array2d(dtype=wp.float64
 @wp.func
 def _cholesky(H: wp.array3d(dtype=wp.float64), b: int, n: int):
     """In place: the lower triangle of H[b] becomes L with L L^T = H[b] (NaN if H is not SPD)."""
-    for j in range(n):
+    for j_ in range(n):
+        j = _nonneg(j_)
         s = H[b, j, j]
-        for k in range(j):
+        for k_ in range(j):
+            k = _nonneg(k_)
             s = s - H[b, j, k] * H[b, j, k]
         ljj = wp.sqrt(s)
         H[b, j, j] = ljj
-        for i in range(j + 1, n):
+        for i_ in range(j + 1, n):
+            i = _nonneg(i_)
             t = H[b, i, j]
-            for k in range(j):
+            for k_ in range(j):
+                k = _nonneg(k_)
                 t = t - H[b, i, k] * H[b, j, k]
             H[b, i, j] = t / ljj
 
@@ -317,15 +323,19 @@ def _cholesky_solve(
     L: wp.array3d(dtype=wp.float64), b: int, n: int, x: wp.array3d(dtype=wp.float64), row: int
 ):
     """In place: x[b, row] <- (L L^T)^-1 x[b, row]."""
-    for i in range(n):
+    for i_ in range(n):
+        i = _nonneg(i_)
         t = x[b, row, i]
-        for k in range(i):
+        for k_ in range(i):
+            k = _nonneg(k_)
             t = t - L[b, i, k] * x[b, row, k]
         x[b, row, i] = t / L[b, i, i]
-    for ii in range(n):
-        i = n - 1 - ii
+    for ii_ in range(n):
+        ii = _nonneg(ii_)
+        i = _nonneg(n - 1 - ii)
         t = x[b, row, i]
-        for k in range(i + 1, n):
+        for k_ in range(i + 1, n):
+            k = _nonneg(k_)
             t = t - L[b, k, i] * x[b, row, k]
         x[b, row, i] = t / L[b, i, i]
 
@@ -333,14 +343,16 @@ def _cholesky_solve(
 @wp.func
 def _load(ws: TreeWork, b: int, row: int, x: wp.array2d(dtype=wp.float64)):
     """vec[b, row] <- x[b] (``[n]``)."""
-    for i in range(x.shape[1]):
+    for i_ in range(x.shape[1]):
+        i = _nonneg(i_)
         ws.vec[b, row, i] = x[b, i]
 
 
 @wp.func
 def _fill(ws: TreeWork, b: int, row: int, n: int, value: wp.float64):
     """vec[b, row, :n] <- value."""
-    for i in range(n):
+    for i_ in range(n):
+        i = _nonneg(i_)
         ws.vec[b, row, i] = value
 
 
@@ -355,7 +367,7 @@ def tree_inverse_dynamics_kernel(
     tau_out: wp.array2d(dtype=wp.float64),
 ):
     """tau = H qdd + c + g + D qd ``[B, n]`` (armature on H's diagonal)."""
-    b = wp.tid()
+    b = _nonneg(wp.tid())
     m = _param_row(theta, b)
     n = q_in.shape[1]
     k_arm = PARAMS_PER_BODY * tr.parent.shape[0]
@@ -364,7 +376,8 @@ def tree_inverse_dynamics_kernel(
     _load(ws, b, ROW_A, qdd_in)
     _poses(tr, ws, b)
     _rnea(tr, ws, theta, b, m, 1, 1)
-    for i in range(n):
+    for i_ in range(n):
+        i = _nonneg(i_)
         arm = theta[m, k_arm + i] * qdd_in[b, i]
         tau_out[b, i] = ws.vec[b, ROW_T, i] + arm + theta[m, k_arm + n + i] * qd_in[b, i]
 
@@ -382,22 +395,26 @@ def tree_forward_dynamics_kernel(
     minv_out: wp.array3d(dtype=wp.float64),
 ):
     """qdd = H^-1 (tau - c - g - D qd) ``[B, n]``; with ``want_minv``, also ``H^-1 [B, n, n]``."""
-    b = wp.tid()
+    b = _nonneg(wp.tid())
     m = _param_row(theta, b)
     n = q_in.shape[1]
     _load(ws, b, ROW_Q, q_in)
     _load(ws, b, ROW_V, qd_in)
     _load(ws, b, ROW_RHS, tau_in)
     _forward_at(tr, ws, theta, b, m, n)
-    for i in range(n):
+    for i_ in range(n):
+        i = _nonneg(i_)
         qdd_out[b, i] = ws.vec[b, ROW_RHS, i]
     if want_minv != 0:
-        for k in range(n):
-            for i in range(n):
+        for k_ in range(n):
+            k = _nonneg(k_)
+            for i_ in range(n):
+                i = _nonneg(i_)
                 ws.vec[b, ROW_RHS, i] = wp.float64(0.0)
             ws.vec[b, ROW_RHS, k] = wp.float64(1.0)
             _cholesky_solve(ws.H, b, n, ws.vec, ROW_RHS)
-            for i in range(n):
+            for i_ in range(n):
+                i = _nonneg(i_)
                 minv_out[b, i, k] = ws.vec[b, ROW_RHS, i]
 
 
@@ -415,14 +432,16 @@ def tree_rk4_step_kernel(
 ):
     """One classical RK4 step of length ``h_in[0]`` (s) of ``(q, qd)' = (qd, qdd(q, qd, tau))``, tau held;
     the same stages as ``sim.integrate.rk4_step``."""
-    b = wp.tid()
+    b = _nonneg(wp.tid())
     m = _param_row(theta, b)
     n = q_in.shape[1]
     h = h_in[0]
     half = wp.float64(0.5) * h
-    for row in range(ROW_KQ, VEC_ROWS):  # the stage carry-overs and sums
+    for row_ in range(ROW_KQ, VEC_ROWS):  # the stage carry-overs and sums
+        row = _nonneg(row_)
         _fill(ws, b, row, n, wp.float64(0.0))
-    for s in range(4):
+    for s_ in range(4):
+        s = _nonneg(s_)
         c = half
         wgt = wp.float64(2.0)
         if s == 0:
@@ -431,12 +450,14 @@ def tree_rk4_step_kernel(
         if s == 3:
             c = h
             wgt = wp.float64(1.0)
-        for i in range(n):
+        for i_ in range(n):
+            i = _nonneg(i_)
             ws.vec[b, ROW_Q, i] = q_in[b, i] + c * ws.vec[b, ROW_KQ, i]
             ws.vec[b, ROW_V, i] = qd_in[b, i] + c * ws.vec[b, ROW_KV, i]
             ws.vec[b, ROW_RHS, i] = tau_in[b, i]
         _forward_at(tr, ws, theta, b, m, n)
-        for i in range(n):
+        for i_ in range(n):
+            i = _nonneg(i_)
             kq = ws.vec[b, ROW_V, i]
             kv = ws.vec[b, ROW_RHS, i]
             ws.vec[b, ROW_KQ, i] = kq
@@ -444,7 +465,8 @@ def tree_rk4_step_kernel(
             ws.vec[b, ROW_SQ, i] = ws.vec[b, ROW_SQ, i] + wgt * kq
             ws.vec[b, ROW_SV, i] = ws.vec[b, ROW_SV, i] + wgt * kv
     h6 = h / wp.float64(6.0)
-    for i in range(n):
+    for i_ in range(n):
+        i = _nonneg(i_)
         q_out[b, i] = q_in[b, i] + h6 * ws.vec[b, ROW_SQ, i]
         qd_out[b, i] = qd_in[b, i] + h6 * ws.vec[b, ROW_SV, i]
 
@@ -461,7 +483,7 @@ def tree_terms_kernel(
     g_out: wp.array2d(dtype=wp.float64),
 ):
     """H(q) ``[B, n, n]`` (armature included), c(q, qd) = C qd and g(q) ``[B, n]`` (no damping)."""
-    b = wp.tid()
+    b = _nonneg(wp.tid())
     m = _param_row(theta, b)
     n = q_in.shape[1]
     _load(ws, b, ROW_Q, q_in)
@@ -469,14 +491,18 @@ def tree_terms_kernel(
     _fill(ws, b, ROW_A, n, wp.float64(0.0))
     _poses(tr, ws, b)
     _rnea(tr, ws, theta, b, m, 0, 1)
-    for i in range(n):
+    for i_ in range(n):
+        i = _nonneg(i_)
         g_out[b, i] = ws.vec[b, ROW_T, i]
     _rnea(tr, ws, theta, b, m, 1, 0)
-    for i in range(n):
+    for i_ in range(n):
+        i = _nonneg(i_)
         c_out[b, i] = ws.vec[b, ROW_T, i]
     _crba(tr, ws, theta, b, m, n)
-    for i in range(n):
-        for k in range(n):
+    for i_ in range(n):
+        i = _nonneg(i_)
+        for k_ in range(n):
+            k = _nonneg(k_)
             H_out[b, i, k] = ws.H[b, i, k]
 
 
@@ -492,7 +518,7 @@ def tree_energy_kernel(
 ):
     """Kinetic energy T (body twists and 1/2 a qd^2 of the armature) and potential
     ``V = -sum_i g . (m_i p_i + R_i h_i)`` (world pose ``R_i, p_i`` of body i), ``[B]`` each (J)."""
-    b = wp.tid()
+    b = _nonneg(wp.tid())
     m = _param_row(theta, b)
     n = q_in.shape[1]
     nb = tr.parent.shape[0]
@@ -503,7 +529,8 @@ def tree_energy_kernel(
     _motion_pass(tr, ws, b, 1, 0)
     kin = wp.float64(0.0)
     pot = wp.float64(0.0)
-    for j in range(nb):
+    for j_ in range(nb):
+        j = _nonneg(j_)
         p = tr.parent[j]
         Rw = ws.R[b, j]
         pw = ws.r[b, j]
@@ -521,7 +548,8 @@ def tree_energy_kernel(
         f_v = mass * v - wp.cross(h, w)
         kin = kin + wp.float64(0.5) * (wp.dot(n_v, w) + wp.dot(f_v, v))
         pot = pot - wp.dot(tr.gravity, mass * pw + Rw @ h)
-    for i in range(n):
+    for i_ in range(n):
+        i = _nonneg(i_)
         kin = kin + wp.float64(0.5) * theta[m, PARAMS_PER_BODY * nb + i] * qd_in[b, i] * qd_in[b, i]
     T_out[b] = kin
     V_out[b] = pot
@@ -539,24 +567,29 @@ def tree_regressor_kernel(
     """The regressor ``A [B, n, P]`` with ``tau = A theta`` (inverse dynamics): column k is the inverse
     dynamics at theta = e_k. A body's unit parameters load only that body, so its 10 unit wrenches
     are propagated up its ancestors alone."""
-    b = wp.tid()
+    b = _nonneg(wp.tid())
     n = q_in.shape[1]
     nb = tr.parent.shape[0]
     k_arm = PARAMS_PER_BODY * nb
-    for i in range(n):
+    for i_ in range(n):
+        i = _nonneg(i_)
         ws.vec[b, ROW_Q, i] = q_in[b, i]
         ws.vec[b, ROW_V, i] = qd_in[b, i]
         ws.vec[b, ROW_A, i] = qdd_in[b, i]
-        for k in range(A_out.shape[2]):
+        for k_ in range(A_out.shape[2]):
+            k = _nonneg(k_)
             A_out[b, i, k] = wp.float64(0.0)
         A_out[b, i, k_arm + i] = qdd_in[b, i]
         A_out[b, i, k_arm + n + i] = qd_in[b, i]
     _poses(tr, ws, b)
     _motion_pass(tr, ws, b, 1, 1)
     zero = wp.float64(0.0)
-    for j in range(nb):
-        for k in range(PARAMS_PER_BODY):
-            for i in range(PARAMS_PER_BODY):  # the unit parameter vector e_k of one body
+    for j_ in range(nb):
+        j = _nonneg(j_)
+        for k_ in range(PARAMS_PER_BODY):
+            k = _nonneg(k_)
+            for i_ in range(PARAMS_PER_BODY):  # the unit parameter vector e_k of one body
+                i = _nonneg(i_)
                 ws.unit[b, i] = zero
             ws.unit[b, k] = wp.float64(1.0)
             mass = ws.unit[b, 0]
@@ -574,224 +607,3 @@ def tree_regressor_kernel(
                 nn = R @ nn + wp.cross(ws.r[b, a], f_par)
                 ff = f_par
                 a = tr.parent[a]
-
-
-# ---------------------------------------------------------------------------------------------- launcher
-
-
-def _f64(x, shape: Sequence[int] | None = None, dtype=wp.float64) -> wp.array:
-    a = np.ascontiguousarray(x, dtype=np.float64)
-    if shape is not None:
-        a = a.reshape(shape)
-    return wp.array(a, dtype=dtype, device="cpu")
-
-
-class TreeDynamics:
-    """Launcher of the tree kernels on the CPU for one tree (parameters are an argument of each call).
-
-    Args (numpy, module docstring for the meaning): ``parent, dof, kind, body [nb]`` ints;
-    ``rot_a, rot_b, rot_c [nb, 3, 3]``; ``t_p, t_c, ax_p, s_w, s_v [nb, 3]``; ``gravity [3]``.
-    Every method takes float64 ``wp.array`` s: ``theta [M, P]`` (M = 1 or B), states ``[B, n]``, and
-    writes its outputs; ``work`` is scratch from :meth:`new_work` (default: the launcher's own,
-    cached per B, so a launcher is not thread-safe unless each thread passes its own).
-    """
-
-    def __init__(self, parent, dof, kind, body, rot_a, rot_b, rot_c, t_p, t_c, ax_p, s_w, s_v, gravity):
-        nb = len(parent)
-        tr = TreeArrays()
-        for name, x in (("parent", parent), ("dof", dof), ("kind", kind), ("body", body)):
-            setattr(tr, name, wp.array(np.asarray(x, dtype=np.int32), dtype=wp.int32, device="cpu"))
-        for name, x in (("rot_a", rot_a), ("rot_b", rot_b), ("rot_c", rot_c)):
-            setattr(tr, name, _f64(x, (nb, 3, 3), wp.mat33d))
-        for name, x in (("t_p", t_p), ("t_c", t_c), ("ax_p", ax_p), ("s_w", s_w), ("s_v", s_v)):
-            setattr(tr, name, _f64(x, (nb, 3), wp.vec3d))
-        tr.gravity = wp.vec3d(*(float(g) for g in gravity))
-        self.tree = tr
-        self.n_bodies = nb
-        self.n_dof = int(sum(int(d) >= 0 for d in dof))
-        self.n_params = PARAMS_PER_BODY * nb + 2 * self.n_dof
-        self._work: dict[int, TreeWork] = {}
-        self._no_minv = wp.zeros((1, 1, 1), dtype=wp.float64, device="cpu")
-        self._recorder = LaunchRecorder()
-
-    def params(self, theta) -> wp.array:
-        """``theta`` (numpy ``[P]`` or ``[M, P]``) as the ``[M, P]`` float64 array the methods take."""
-        theta = np.atleast_2d(np.asarray(theta, dtype=np.float64))
-        if theta.ndim != 2 or theta.shape[1] != self.n_params:
-            raise KernelShapeError(f"theta must have shape [M, {self.n_params}], got {list(theta.shape)}")
-        return _f64(theta)
-
-    def new_work(self, b: int) -> TreeWork:
-        """Fresh scratch for B = b states."""
-        ws = TreeWork()
-        nb, n = self.n_bodies, self.n_dof
-        ws.cm = wp.zeros((b, nb), dtype=wp.float64, device="cpu")
-        ws.unit = wp.zeros((b, PARAMS_PER_BODY), dtype=wp.float64, device="cpu")
-        ws.ch = wp.zeros((b, nb), dtype=wp.vec3d, device="cpu")
-        for name in ("R", "Rw", "cI"):
-            setattr(ws, name, wp.zeros((b, nb), dtype=wp.mat33d, device="cpu"))
-        for name in ("r", "pw", "w", "v", "al", "a", "fn", "ff"):
-            setattr(ws, name, wp.zeros((b, nb), dtype=wp.vec3d, device="cpu"))
-        ws.H = wp.zeros((b, n, n), dtype=wp.float64, device="cpu")
-        ws.vec = wp.zeros((b, VEC_ROWS, n), dtype=wp.float64, device="cpu")
-        return ws
-
-    def _ws(self, b: int, work: TreeWork | None) -> TreeWork:
-        if work is not None:
-            return work
-        if b not in self._work:
-            self._work[b] = self.new_work(b)
-        return self._work[b]
-
-    def _check(self, theta: wp.array | None, *states: wp.array) -> int:
-        b = states[0].shape[0]
-        for a in states:
-            if a.dtype != wp.float64 or a.ndim != 2 or tuple(a.shape) != (b, self.n_dof):
-                raise KernelShapeError(f"state arrays must be float64 [B, {self.n_dof}], got {a.shape}")
-        if theta is not None and (
-            theta.ndim != 2 or theta.shape[0] not in (1, b) or theta.shape[1] != self.n_params
-        ):
-            raise KernelShapeError(f"theta must be [1 or B={b}, {self.n_params}], got {theta.shape}")
-        return b
-
-    def _launch(self, kernel, b: int, inputs: list, outputs: list) -> None:
-        self._recorder.launch(kernel, b, inputs, "cpu", outputs)
-
-    def record(self, fn: Callable[[], None]) -> DirectReplay:
-        """The launches ``fn`` issues through this launcher, recorded (not run) for direct replay
-        (:class:`warp_kernels.replay.DirectReplay`; ``fn`` must only launch)."""
-        return self._recorder.record(fn)
-
-    def inverse(self, theta, q, qd, qdd, tau_out, work=None) -> None:
-        """``tau_out [B, n]`` <- inverse dynamics at ``q, qd, qdd``."""
-        b = self._check(theta, q, qd, qdd, tau_out)
-        ws = self._ws(b, work)
-        self._launch(tree_inverse_dynamics_kernel, b, [self.tree, theta, q, qd, qdd, ws], [tau_out])
-
-    def forward(self, theta, q, qd, tau, qdd_out, minv_out=None, work=None) -> None:
-        """``qdd_out [B, n]`` <- forward dynamics at ``q, qd, tau``; ``minv_out [B, n, n]`` <- H^-1
-        if given."""
-        b = self._check(theta, q, qd, tau, qdd_out)
-        want = minv_out is not None
-        if want and tuple(minv_out.shape) != (b, self.n_dof, self.n_dof):
-            raise KernelShapeError(f"minv_out must be [B, n, n], got {minv_out.shape}")
-        ws = self._ws(b, work)
-        outputs = [qdd_out, minv_out if want else self._no_minv]
-        self._launch(tree_forward_dynamics_kernel, b, [self.tree, theta, q, qd, tau, int(want), ws], outputs)
-
-    def rk4_step(self, theta, q, qd, tau, h, q_out, qd_out, work=None) -> None:
-        """``(q_out, qd_out) [B, n]`` <- one RK4 step of ``h[0]`` seconds (``h`` a float64 ``[1]``
-        array) from ``(q, qd)`` with tau held."""
-        b = self._check(theta, q, qd, tau, q_out, qd_out)
-        ws = self._ws(b, work)
-        self._launch(tree_rk4_step_kernel, b, [self.tree, theta, q, qd, tau, h, ws], [q_out, qd_out])
-
-    def terms(self, theta, q, qd, H_out, c_out, g_out, work=None) -> None:
-        """``H_out [B, n, n]``, ``c_out, g_out [B, n]`` <- H(q), c(q, qd), g(q)."""
-        b = self._check(theta, q, qd, c_out, g_out)
-        ws = self._ws(b, work)
-        self._launch(tree_terms_kernel, b, [self.tree, theta, q, qd, ws], [H_out, c_out, g_out])
-
-    def energy(self, theta, q, qd, T_out, V_out, work=None) -> None:
-        """``T_out, V_out [B]`` <- kinetic and potential energy at ``(q, qd)``."""
-        b = self._check(theta, q, qd)
-        ws = self._ws(b, work)
-        self._launch(tree_energy_kernel, b, [self.tree, theta, q, qd, ws], [T_out, V_out])
-
-    def regressor(self, q, qd, qdd, A_out, work=None) -> None:
-        """``A_out [B, n, P]`` <- the regressor at ``(q, qd, qdd)``."""
-        b = self._check(None, q, qd, qdd)
-        ws = self._ws(b, work)
-        self._launch(tree_regressor_kernel, b, [self.tree, q, qd, qdd, ws], [A_out])
-
-    def single_state(self, theta) -> SingleStateTree:
-        """Fixed B = 1 buffers with recorded launches for parameters ``theta [1, P]`` (see
-        :class:`SingleStateTree`)."""
-        return SingleStateTree(self, theta)
-
-
-class SingleStateTree:
-    """One state's inverse and forward dynamics (with H^-1), H / c / g, energy and RK4 step on fixed
-    ``[1, n]`` buffers, for fixed parameters ``theta [1, P]`` (read at each call: in-place updates
-    are seen).
-
-    Each call's launch is recorded once and replayed directly (:class:`warp_kernels.replay.DirectReplay`:
-    the kernel's entry point on its argument block, no Python argument packing), on any thread.
-    Inputs are sequences of n floats, outputs lists. Holds its own scratch; not thread-safe (one per
-    user).
-    """
-
-    def __init__(self, dyn: TreeDynamics, theta: wp.array):
-        n = dyn.n_dof
-        self.n_dof = n
-        ws = dyn.new_work(1)
-
-        def z(*shape: int) -> wp.array:
-            return wp.zeros(shape, dtype=wp.float64, device="cpu")
-
-        # the inputs q, qd and x (qdd or tau) are rows of one buffer, written in one ctypes copy
-        self.io = z(3, n)
-        self.q, self.qd, self.x = self.io[0:1], self.io[1:2], self.io[2:3]
-        self.out, self.q_out, self.g = z(1, n), z(1, n), z(1, n)
-        self.minv, self.h, self.T, self.V = z(1, n, n), z(1), z(1), z(1)
-        self._io = (ctypes.c_double * (3 * n)).from_address(self.io.ptr)
-        self._zeros = [0.0] * (2 * n)
-        # numpy views of the outputs (zero-copy on the CPU)
-        self._out, self._q_out, self._g = self.out.numpy()[0], self.q_out.numpy()[0], self.g.numpy()[0]
-        self._minv, self._h, self._T, self._V = (
-            self.minv.numpy()[0],
-            self.h.numpy(),
-            self.T.numpy(),
-            self.V.numpy(),
-        )
-        self._h[0] = math.nan
-        calls = {
-            "inverse": lambda: dyn.inverse(theta, self.q, self.qd, self.x, self.out, ws),
-            "forward": lambda: dyn.forward(theta, self.q, self.qd, self.x, self.out, self.minv, ws),
-            "rk4": lambda: dyn.rk4_step(theta, self.q, self.qd, self.x, self.h, self.q_out, self.out, ws),
-            "terms": lambda: dyn.terms(theta, self.q, self.qd, self.minv, self.out, self.g, ws),
-            "energy": lambda: dyn.energy(theta, self.q, self.qd, self.T, self.V, ws),
-        }
-        for call in calls.values():
-            call()  # compiles the module and allocates before the recording
-        calls = {k: dyn.record(c).run for k, c in calls.items()}
-        self._inverse, self._forward, self._rk4 = calls["inverse"], calls["forward"], calls["rk4"]
-        self._terms, self._energy = calls["terms"], calls["energy"]
-
-    def inverse1(self, q, qd, qdd) -> list[float]:
-        """tau ``[n]``."""
-        self._io[:] = [*q, *qd, *qdd]
-        self._inverse()
-        return self._out.tolist()
-
-    def forward1(self, q, qd, tau) -> list[float]:
-        """qdd ``[n]``."""
-        self._io[:] = [*q, *qd, *tau]
-        self._forward()
-        return self._out.tolist()
-
-    def minv1(self, q) -> list[list[float]]:
-        """``H(q)^-1 [n][n]``."""
-        self._io[:] = [*q, *self._zeros]
-        self._forward()
-        return self._minv.tolist()
-
-    def terms1(self, q, qd) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Copies of H ``[n, n]``, c ``[n]``, g ``[n]``."""
-        self._io[: 2 * self.n_dof] = [*q, *qd]
-        self._terms()
-        return self._minv.copy(), self._out.copy(), self._g.copy()
-
-    def energy1(self, q, qd) -> tuple[float, float]:
-        """(T, V) in J."""
-        self._io[: 2 * self.n_dof] = [*q, *qd]
-        self._energy()
-        return float(self._T[0]), float(self._V[0])
-
-    def rk4(self, q, qd, tau, h: float) -> tuple[list[float], list[float]]:
-        """One RK4 step of ``h`` seconds with tau held: the new ``(q, qd)``."""
-        self._io[:] = [*q, *qd, *tau]
-        if h != self._h[0]:
-            self._h[0] = h
-        self._rk4()
-        return self._q_out.tolist(), self._out.tolist()
