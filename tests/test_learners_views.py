@@ -15,7 +15,7 @@ from learners.models.base import SeedDynamics, StackedDynamics
 from learners.models.views import MAX_CAPTURED_STATES, FeedForwardDynamics, NumpyMLP, WarpDynamics, features
 from learners.nets import FeatureTransform
 from learners.registry import build_model
-from sim.protocol import DynamicsModel, inverse_at, terms_at
+from sim.protocol import DynamicsModel, batched_terms, inverse_at, protocol_terms, terms_at
 
 VIEW_RTOL = 1e-12  # float64 view vs float64 torch model, relative to max(1, |reference|)
 STATS_RTOL = 1e-12  # the captured call's seed mean / std vs numpy's over the seeds' own calls (float64)
@@ -138,6 +138,25 @@ def test_single_state_calls_equal_the_torch_model(name):
     _close(b, b_ref)
     _close(a, np.stack(cols, axis=1))
     _close((np.array([t]), np.array([v])), ref.energy(q, np.array([other])))
+
+
+@pytest.mark.parametrize("name", ["delan-blackbox", "hnn-blackbox"])
+def test_blackbox_terms_batch_equals_the_protocols_inverses(name):
+    """One derivative pass (the HNN: one Newton solve for p at both velocities) gives the protocol's
+    n + 1 inverses and its energy: A = the mass matrix, b = the inverse at qdd = 0, T, V."""
+    model = _model(name)
+    view = model.dynamics(0)
+    q, qd, _ = _states(b=5, seed=6)
+    qe = 0.5 * qd
+    if name == "hnn-blackbox":  # velocities of momenta the untrained H maps back (Newton converges)
+        qs = torch.as_tensor(q)[None].expand(len(SEEDS), -1, -1)
+        qd, qe = (
+            model.velocity(qs, torch.as_tensor(c * q)[None].expand_as(qs))[0].detach().numpy()
+            for c in (0.1, 0.05)
+        )
+    ref = protocol_terms(view, q, qd, qe)
+    assert all(np.isfinite(r).all() for r in ref)  # a comparison of NaNs would prove nothing
+    _close(batched_terms(view, q, qd, qe), ref)
 
 
 def test_single_state_call_invalidates_the_last_evaluation():

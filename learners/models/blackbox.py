@@ -29,7 +29,7 @@ import numpy as np
 import torch
 
 from learners.models.base import StackedModel
-from learners.models.views import BlackBoxHamiltonianDynamics, BlackBoxLagrangianDynamics
+from learners.models.views_blackbox import BlackBoxHamiltonianDynamics, BlackBoxLagrangianDynamics
 from learners.nets import FeatureTransform, StackedMLP, seed_generators, small_eigvalsh, small_solve
 
 HESSIAN_RCOND = 1e-7  # |lambda_min| / |lambda_max| below this (or lambda_min <= 0): singular/indefinite
@@ -106,7 +106,8 @@ class BlackBoxLagrangian(_EnergyNetModel):
 
     def dynamics(self, seed_index: int | None = None) -> BlackBoxLagrangianDynamics:
         """The float64 numpy DynamicsModel of one seed (or all): the network and its input derivatives
-        in numpy (:class:`learners.models.views.BlackBoxLagrangianDynamics`: a snapshot of the weights)."""
+        in numpy (:class:`learners.models.views_blackbox.BlackBoxLagrangianDynamics`: a snapshot of the
+        weights)."""
         return BlackBoxLagrangianDynamics(self, seed_index)
 
     def inverse_t(self, q, qd, qdd):
@@ -169,7 +170,7 @@ class BlackBoxHamiltonian(_EnergyNetModel):
     newton_iterations = 3
 
     def dynamics(self, seed_index: int | None = None) -> BlackBoxHamiltonianDynamics:
-        """The float64 numpy DynamicsModel of one seed (or all) (:class:`learners.models.views.
+        """The float64 numpy DynamicsModel of one seed (or all) (:class:`learners.models.views_blackbox.
         BlackBoxHamiltonianDynamics`: a snapshot of the weights)."""
         return BlackBoxHamiltonianDynamics(self, seed_index)
 
