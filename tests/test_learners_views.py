@@ -124,7 +124,7 @@ def test_single_state_calls_equal_the_torch_model(name):
     q, qd, x = _states(b=1, seed=6)
     if name == "hnn-blackbox":  # qd in the untrained H's range (as above)
         qs, ps = (torch.as_tensor(y)[None].expand(len(SEEDS), -1, -1) for y in (q, 0.1 * qd))
-        qd = model.velocity(qs, ps)[1].detach().numpy()[:1]
+        qd = model.velocity(qs, ps)[0].detach().numpy()  # the view's seed (index 0)
     ql, vl, xl = (y[0].tolist() for y in (q, qd, x))
     _close(inverse_at(view, ql, vl, xl), ref.inverse(q, qd, x)[0])
     other = [0.5 * vl[0], -vl[1]]
@@ -135,6 +135,7 @@ def test_single_state_calls_equal_the_torch_model(name):
     a, b, t, v = terms_at(view, ql, vl, other)
     b_ref = ref.inverse(q, qd, np.zeros((1, N_DOF)))[0]
     cols = [ref.inverse(q, qd, np.eye(N_DOF)[j : j + 1])[0] - b_ref for j in range(N_DOF)]
+    assert np.isfinite(b_ref).all() and np.isfinite(cols).all()  # NaN against NaN would prove nothing
     _close(b, b_ref)
     _close(a, np.stack(cols, axis=1))
     _close((np.array([t]), np.array([v])), ref.energy(q, np.array([other])))
