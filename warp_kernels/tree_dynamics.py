@@ -205,8 +205,7 @@ def _rnea(
         )
         ws.fn[b, j] = n
         ws.ff[b, j] = f
-    for jj_ in range(nb):
-        jj = _nonneg(jj_)
+    for jj in range(nb):
         j = _nonneg(nb - 1 - jj)
         nj = ws.fn[b, j]
         fj = ws.ff[b, j]
@@ -235,8 +234,7 @@ def _crba(tr: TreeArrays, ws: TreeWork, theta: wp.array2d(dtype=wp.float64), b: 
         ws.cm[b, j] = theta[m, k]
         ws.ch[b, j] = wp.vec3d(theta[m, k + 1], theta[m, k + 2], theta[m, k + 3])
         ws.cI[b, j] = _body_inertia(theta, m, k)
-    for jj_ in range(nb):
-        jj = _nonneg(jj_)
+    for jj in range(nb):
         j = _nonneg(nb - 1 - jj)
         p = tr.parent[j]
         if p >= 0:
@@ -330,8 +328,7 @@ def _cholesky_solve(
             k = _nonneg(k_)
             t = t - L[b, i, k] * x[b, row, k]
         x[b, row, i] = t / L[b, i, i]
-    for ii_ in range(n):
-        ii = _nonneg(ii_)
+    for ii in range(n):
         i = _nonneg(n - 1 - ii)
         t = x[b, row, i]
         for k_ in range(i + 1, n):
