@@ -255,14 +255,16 @@ class TreeSysIdDynamics:
         """:func:`sim.protocol.terms_at`: :meth:`terms_batch` at one state (the base model's
         single-state call; the Coulomb term by its batched law at B = 1: the same bits)."""
         h, b, t, v = self.base.terms_at(q, qd, qd_energy)
-        f = self.friction(np.array([qd], dtype=np.float64))[0].tolist()
-        return h, [bi + fi for bi, fi in zip(b, f, strict=True)], t, v
+        return h, [bi + fi for bi, fi in zip(b, self._friction_at(qd), strict=True)], t, v
 
     def inverse_at(self, q: list[float], qd: list[float], qdd: list[float]) -> list[float]:
         """``tau`` (n floats) at one state: the base model's single-state call plus the Coulomb term
         (its batched law at B = 1, so one state and a fleet's batch give the same numbers)."""
-        f = self.friction(np.array([qd], dtype=np.float64))[0].tolist()
-        return [t + fi for t, fi in zip(self.base.inverse_at(q, qd, qdd), f, strict=True)]
+        return [t + fi for t, fi in zip(self.base.inverse_at(q, qd, qdd), self._friction_at(qd), strict=True)]
+
+    def _friction_at(self, qd: list[float]) -> list[float]:
+        """:meth:`friction` at one state (n floats): the batched law at B = 1, a fleet's bits."""
+        return self.friction(np.array([qd], dtype=np.float64))[0].tolist()
 
 
 def _np(x) -> np.ndarray:

@@ -59,6 +59,12 @@ def _coriolis_entries(e: Entries, qd1, qd2) -> tuple[Any, Any]:
     return (e.d11 * qd1 + e.d12 * qd2) * qd2, 0.5 * (e.d22 * qd2 * qd2 - e.d11 * qd1 * qd1)
 
 
+def _bias_entries(e: Entries, qd1, qd2, damping: list[float]) -> tuple[Any, Any]:
+    """``b = c + g + D qd`` (the inverse at qdd = 0, in its order of operations), elementwise."""
+    c1, c2 = _coriolis_entries(e, qd1, qd2)
+    return c1 + e.g1 + qd1 * damping[0], c2 + e.g2 + qd2 * damping[1]
+
+
 def _sym2(h11: Array, h12: Array, h22: Array) -> Array:
     h11, h12, h22 = np.broadcast_arrays(h11, h12, h22)
     return np.stack([np.stack([h11, h12], -1), np.stack([h12, h22], -1)], -2)
@@ -142,9 +148,7 @@ class ClosedFormModel:
         qd = check_batch("qd", qd, self.n_dof, like=q)
         qe = check_batch("qd_energy", qd_energy, self.n_dof, like=q)
         e = self._at(q)
-        c1, c2 = _coriolis_entries(e, qd[:, 0], qd[:, 1])
-        d1, d2 = self.damping.tolist()
-        b = np.stack(np.broadcast_arrays(c1 + e.g1 + qd[:, 0] * d1, c2 + e.g2 + qd[:, 1] * d2), -1)
+        b = np.stack(np.broadcast_arrays(*_bias_entries(e, qd[:, 0], qd[:, 1], self.damping.tolist())), -1)
         h = _sym2(e.h11, e.h12, e.h22)
         return h, b, kinetic_energy_batch(h, qe), np.broadcast_to(e.v, q.shape[:1]).copy()
 
@@ -154,10 +158,8 @@ class ClosedFormModel:
         """:func:`sim.protocol.terms_at`: :meth:`terms_batch` at one state on floats (a controller's
         tick: no numpy per operation), with the same bits."""
         e = self.entries(q[0], q[1], _sin, _cos)
-        c1, c2 = _coriolis_entries(e, qd[0], qd[1])
-        d1, d2 = self.damping.tolist()
         h = [[float(e.h11), float(e.h12)], [float(e.h12), float(e.h22)]]
-        b = [float(c1 + e.g1 + qd[0] * d1), float(c2 + e.g2 + qd[1] * d2)]
+        b = [float(x) for x in _bias_entries(e, qd[0], qd[1], self.damping.tolist())]
         return h, b, kinetic_energy_at(h, qd_energy), float(e.v)
 
 
