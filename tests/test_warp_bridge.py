@@ -170,6 +170,7 @@ def test_a_dropped_model_frees_its_cached_warp_model() -> None:
     q, v, tau = (t.requires_grad_(True) for t in _inputs(torch.float64, 2, 5, 2))
     warp_forward(model, q, v, tau).sum().backward()
     assert model in warp_bridge._LOCAL.caches
+    gc.collect()  # earlier tests' dead models leave the cache now, not in the count below
     ref, before = weakref.ref(model), len(warp_bridge._LOCAL.caches)
     del model
     gc.collect()
