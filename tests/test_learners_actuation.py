@@ -17,6 +17,8 @@ from learners.models.actuation import (
     FrictionConfig,
     StackedFriction,
     friction_force,
+    friction_force_at,
+    joint_friction_terms,
     smooth_sign,
     wrap_model,
 )
@@ -38,6 +40,7 @@ ROLLOUT_STEPS, ROLLOUT_DT = 25, 0.02  # unforced rollouts (s)
 SEEDS = [0, 1]
 N_DOF = 2
 ALL_TERMS = FrictionConfig(viscous=True, coulomb=True, stiction=True)
+ALL_KEYS = ("viscous", "coulomb", "stiction")
 PHYSICS = ["delan-structured", "delan-blackbox", "hnn-structured", "hnn-blackbox"]
 
 
@@ -483,6 +486,25 @@ def test_friction_law_on_floats_equals_numpy(shape):
     got = [friction_force(float(v), co, 0.02, shape) for v in qd]
     assert all(isinstance(f, float) for f in got)
     np.testing.assert_allclose(got, want, rtol=FLOAT_LAW_RTOL, atol=0)
+
+
+@pytest.mark.parametrize("shape", SMOOTH_SIGNS)
+@pytest.mark.parametrize(
+    "terms", [("viscous",), ("coulomb",), ("viscous", "coulomb"), ("stiction",), ALL_KEYS, ()]
+)
+def test_friction_at_one_state_is_the_float_law_bit_for_bit(terms, shape):
+    """friction_force_at (all joints of a tick at once) is friction_force on each joint's float, scaled."""
+    qd = [-0.3, -0.01, 0.0, 0.004, 0.5]
+    co = {"viscous": 0.2, "coulomb": 0.1, "stiction": 0.05, "stribeck_velocity": 0.08}
+    co = {k: v for k, v in co.items() if k in terms or (k == "stribeck_velocity" and "stiction" in terms)}
+    joints = [joint_friction_terms({k: v * (1 + j) for k, v in co.items()}) for j in range(len(qd))]
+    want = [
+        0.7 * friction_force(v, {k: x * (1 + j) for k, x in co.items()}, 0.02, shape)
+        for j, v in enumerate(qd)
+    ]
+    assert friction_force_at(qd, joints, 0.02, shape, 0.7) == want
+    with pytest.raises(ConfigError, match="v_eps"):
+        friction_force_at(qd, joints, 0.0, shape, 0.7)
 
 
 def test_coulomb_friction_takes_the_configured_sign():

@@ -234,6 +234,45 @@ def friction_force(qd, coefficients: dict, v_eps: float, sign: str = "tanh"):
     return f
 
 
+def joint_friction_terms(coefficients: dict) -> tuple[float | None, float | None, float, float | None]:
+    """One joint's float coefficients (a dict of :func:`friction_force`) as the tuple
+    :func:`friction_force_at` takes: ``(coulomb, stiction, stribeck_velocity, viscous)``, None for an
+    absent term (``stribeck_velocity`` 1.0 without stiction: unused)."""
+    get = coefficients.get
+    st = get("stiction")
+    return (
+        get("coulomb"),
+        st,
+        float(coefficients["stribeck_velocity"]) if st is not None else 1.0,
+        get("viscous"),
+    )
+
+
+def friction_force_at(
+    qd: Sequence[float], joints: Sequence[tuple], v_eps: float, sign: str, scale: float
+) -> list[float]:
+    """``scale * f(qd_j)`` for the joints of one state, Python floats in and out: :func:`friction_force`'s
+    float path, operation for operation (the same bits), with its dispatch and :func:`smooth_sign`'s
+    checks done once per call instead of once per joint (a controller's tick). ``joints``: one
+    :func:`joint_friction_terms` tuple per joint."""
+    smooth_sign(0.0, v_eps, sign)  # the checks (a bad width or shape raises here)
+    cube = sign == "tanh3"
+    out = []
+    for v, (fc, ds, vs, d) in zip(qd, joints, strict=True):
+        amp = fc
+        if ds is not None:
+            st = ds * math.exp(-((v / vs) ** 2))
+            amp = st if amp is None else amp + st
+        f = None
+        if amp is not None:
+            t = math.tanh(v / v_eps)
+            f = amp * (t * t * t if cube else t)
+        if d is not None:
+            f = d * v if f is None else f + d * v
+        out.append(scale * (0.0 if f is None else f))
+    return out
+
+
 class Actuated(StackedModel):
     """``inner`` (any physics :class:`StackedModel`) with friction, a white- or black-box actuator and
     a torque scale.

@@ -521,9 +521,13 @@ class ActuatedDynamics:
     ``qdd = inner.forward(q, qd, G u / s - f')``; H, c, g, T, V are s times the inner model's."""
 
     def __init__(self, model: Any, seed_index: int | None = None):
-        from learners.models.actuation import friction_force  # (actuation imports this module)
+        from learners.models.actuation import (  # (actuation imports this module)
+            friction_force,
+            friction_force_at,
+            joint_friction_terms,
+        )
 
-        self._law = friction_force
+        self._law, self._law_at = friction_force, friction_force_at
         self.inner = model.inner.dynamics(seed_index)
         self.n_dof = model.n_dof
         self.name = model.name
@@ -536,8 +540,9 @@ class ActuatedDynamics:
             co = model.friction.coefficients()
             self.coefficients = {k: v.detach()[sel].double().numpy()[:, None, :] for k, v in co.items()}
             if self.single:  # per joint, floats: the single-state path (_friction_at)
-                self._joint_coefficients = [
-                    {k: float(v[0, 0, j]) for k, v in self.coefficients.items()} for j in range(self.n_dof)
+                self._joint_terms = [
+                    joint_friction_terms({k: float(v[0, 0, j]) for k, v in self.coefficients.items()})
+                    for j in range(self.n_dof)
                 ]
         self.g_nets = None
         if model.g_net is not None:
@@ -574,18 +579,16 @@ class ActuatedDynamics:
         """``f(qd) = s f'(qd)`` (n floats) at one state, joint by joint on floats (the one law)."""
         if self.friction_cfg is None:
             return [0.0] * self.n_dof
-        cfg, s = self.friction_cfg, self.s
-        joints = zip(qd, self._joint_coefficients, strict=True)
-        return [s * self._law(v, co, cfg.v_eps, cfg.sign) for v, co in joints]
+        cfg = self.friction_cfg
+        return self._law_at(qd, self._joint_terms, cfg.v_eps, cfg.sign, self.s)
 
     def inverse_at(self, q: list[float], qd: list[float], qdd: list[float]) -> list[float]:
         """``tau`` (n floats) at one state; the white-box actuator on floats around the inner model's
         single-state call, the black-box one through the batched path."""
         if self.g_nets is not None or not hasattr(self.inner, "inverse_at"):
             return batched_inverse_at(self, q, qd, qdd)
-        s = self.s
-        rb = self.inner.inverse_at(q, qd, qdd)
-        return [s * t + f for t, f in zip(rb, self._friction_at(qd), strict=True)]
+        s, rb, f = self.s, self.inner.inverse_at(q, qd, qdd), self._friction_at(qd)
+        return [s * rb[i] + f[i] for i in range(self.n_dof)]  # (indexing: a zip here costs ~0.5 us)
 
     def terms_at(
         self, q: list[float], qd: list[float], qd_energy: list[float]
