@@ -21,7 +21,7 @@ coefficient (N m s/rad or N s/m, ``tau_j += d_j qd_j``) per DoF. Joint index j i
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import cached_property
 
 import numpy as np
@@ -247,7 +247,18 @@ def tree_from_model(model, name: str = "", damping=None) -> KinematicTree:
 
 
 def tree_from_spec(spec, damping: bool = True) -> KinematicTree:
-    """The tree of a :class:`sim.robots.RobotSpec` (its Newton model built on the CPU); viscous
+    """The tree of a :class:`sim.robots.RobotSpec` (its Newton model built on the CPU; a registered
+    robot's tree is read from :mod:`sim.tree_cache` once built, without importing Newton); viscous
     damping ``spec.damping`` when ``damping``, else zeros."""
-    model = spec.build().finalize(device="cpu")
-    return tree_from_model(model, spec.name, damping=spec.damping if damping else None)
+    from sim.newton_options import apply_requested
+    from sim.tree_cache import cached_tree
+
+    def build() -> KinematicTree:
+        apply_requested()  # before Newton's modules compile (sim.newton_options)
+        return tree_from_model(spec.build().finalize(device="cpu"), spec.name)
+
+    tree = cached_tree(spec, build)
+    n = tree.n_dof
+    return replace(
+        tree, damping=np.asarray(spec.damping, dtype=np.float64).copy() if damping else np.zeros(n)
+    )

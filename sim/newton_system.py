@@ -19,14 +19,17 @@ Newton's own first-order solvers drift far more at 2 ms and are not used for gro
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
-import newton
 import numpy as np
 import warp as wp
 
 from sim.integrate import check_batch, rollout_rk4
 from sim.newton_options import apply_requested
 from sim.robots import RobotSpec
+
+if TYPE_CHECKING:
+    import newton
 
 _DEVICE = "cpu"
 
@@ -65,7 +68,6 @@ class NewtonSystem:
     """
 
     def __init__(self, spec: RobotSpec, damping: bool = True, chunk: int = 1024) -> None:
-        apply_requested()  # forward-only Newton modules, if this process asked (sim.newton_options)
         self.spec = spec
         self.name = spec.name
         self.n_dof = spec.n_dof
@@ -101,6 +103,11 @@ class NewtonSystem:
     # ------------------------------------------------------------------ Newton evaluation
     def _replica(self, k: int) -> _Replica:
         if k not in self._replicas:
+            # Newton is imported here, at the first evaluation: a process that uses only the robot's
+            # metadata or its rigid-body model (sim.tree_cache) never pays for the import (~3-5 s)
+            apply_requested()  # forward-only Newton modules, if this process asked (sim.newton_options)
+            import newton
+
             single = self.spec.build()
             main = newton.ModelBuilder(up_axis=single.up_axis, gravity=tuple(single.gravity))
             main.replicate(single, k)
@@ -134,6 +141,8 @@ class NewtonSystem:
             r.joint_qd[: b * n] = qd.reshape(-1)
         r.state.joint_q.assign(r.joint_q)
         r.state.joint_qd.assign(r.joint_qd)
+        import newton  # (imported by _replica)
+
         newton.eval_fk(r.model, r.state.joint_q, r.state.joint_qd, r.state)
         newton.eval_inverse_dynamics_passive(
             r.model,
