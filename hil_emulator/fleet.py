@@ -260,16 +260,21 @@ class FleetActuator:
 # ---------------------------------------------------------------------------------------------- safety
 
 
-def safety_stops(hw: FleetHardware, q: np.ndarray, qd: np.ndarray, u: np.ndarray) -> list[str | None]:
+def safety_stops(
+    hw: FleetHardware, q: np.ndarray, qd: np.ndarray, u: np.ndarray, running: np.ndarray | None = None
+) -> list[str | None]:
     """Per episode the :class:`~hil_emulator.blocks.Safety` stop reason at ``(q, qd)`` with the last
-    command ``u`` (None: go on): a vectorised screen, then the episode's Safety block for the flagged."""
+    command ``u`` (None: go on; always None for an episode not ``running [E]``, stopped already): a
+    vectorised screen, then the episode's Safety block for the flagged."""
     finite = np.isfinite(q) & np.isfinite(qd)
     bad = ~finite | (q < hw.q_lo) | (q > hw.q_hi) | (np.abs(qd) > hw.qd_max)
-    over = np.zeros(q.shape[0], dtype=bool)
+    flagged = bad.any(1)
     if hw.stop_on_command_limit:
-        over = ~(np.abs(u) <= hw.u_limit).all(1)
+        flagged |= ~(np.abs(u) <= hw.u_limit).all(1)
+    if running is not None:
+        flagged &= running
     out: list[str | None] = [None] * q.shape[0]
-    for e in np.flatnonzero(bad.any(1) | over):  # the episode's own Safety block words the reason
+    for e in np.flatnonzero(flagged):  # the episode's own Safety block words the reason
         out[e] = hw.safety[e].update(0, {"q": q[e], "qd": qd[e], "u": u[e]})["stop"]
     return out
 
@@ -277,23 +282,42 @@ def safety_stops(hw: FleetHardware, q: np.ndarray, qd: np.ndarray, u: np.ndarray
 # ---------------------------------------------------------------------------------------------- plant
 
 
+class _RowBuffers:
+    """Float64 Warp arrays of E rows with their numpy views; a kernel runs on the first k rows
+    (``views(k)``, cached per k), filled with the k episodes it evaluates."""
+
+    def __init__(self, shapes: dict[str, tuple[int, ...]]):
+        import warp as wp
+
+        self.arrays = {k: wp.zeros(s, dtype=wp.float64, device="cpu") for k, s in shapes.items()}
+        self.np = {k: a.numpy() for k, a in self.arrays.items()}
+        self._views: dict[int, dict] = {}
+
+    def views(self, k: int) -> dict:
+        if k not in self._views:
+            self._views[k] = {name: a[:k] for name, a in self.arrays.items()}
+        return self._views[k]
+
+
 class FleetPlant:
     """The E plants: state ``q, qd [E, n]`` advanced by :meth:`step` (module docstring, stage 5) with
-    the batched float64 tree kernels; episodes not ``active`` keep their state."""
+    the batched float64 tree kernels; episodes not ``active`` keep their state and are not evaluated
+    (each episode's numbers do not depend on which others are in the batch)."""
 
     def __init__(self, hw: FleetHardware, q0: np.ndarray, qd0: np.ndarray):
         import warp as wp
 
         self.hw = hw
         self.dyn = launcher(hw.tree)
-        e, n = hw.episodes, hw.n
+        e, n, p = hw.episodes, hw.n, hw.theta.shape[1]
         self.q0 = np.broadcast_to(np.asarray(q0, dtype=np.float64), (e, n)).copy()
         self.qd0 = np.broadcast_to(np.asarray(qd0, dtype=np.float64), (e, n)).copy()
-        self._theta = self.dyn.params(hw.theta)
-        self._work = self.dyn.new_work(e)
-        z = lambda *s: wp.zeros(s, dtype=wp.float64, device="cpu")  # noqa: E731
-        self._q, self._qd, self._tau, self._q_out, self._qd_out = (z(e, n) for _ in range(5))
-        self._h = z(1)
+        self._work = self.dyn.new_work(e)  # rows 0..k-1 serve a launch on k episodes
+        state = {"theta": (e, p), "q": (e, n), "qd": (e, n), "tau": (e, n)}
+        self._step_bufs = _RowBuffers({**state, "q_out": (e, n), "qd_out": (e, n)})
+        self._fwd_bufs = _RowBuffers({**state, "qdd": (e, n), "minv": (e, n, n)})
+        self._step_rows: np.ndarray | None = None  # the episodes whose theta _step_bufs holds
+        self._h = wp.zeros(1, dtype=wp.float64, device="cpu")
         self._h.numpy()[0] = DT / hw.substeps
         self.reset()
 
@@ -301,43 +325,45 @@ class FleetPlant:
         self.q, self.qd = self.q0.copy(), self.qd0.copy()
         self.tau = np.zeros_like(self.q)
 
-    def _rk4(self, q, qd, tau) -> tuple[np.ndarray, np.ndarray]:
-        self._q.numpy()[...] = q
-        self._qd.numpy()[...] = qd
-        self._tau.numpy()[...] = tau
-        self.dyn.rk4_step(
-            self._theta, self._q, self._qd, self._tau, self._h, self._q_out, self._qd_out, self._work
-        )
-        return self._q_out.numpy().copy(), self._qd_out.numpy().copy()
+    def _rk4(self, rows: np.ndarray, q, qd, tau) -> tuple[np.ndarray, np.ndarray]:
+        """One RK4 substep of episodes ``rows [k]`` from ``(q, qd) [k, n]`` with ``tau`` held."""
+        k, buf = len(rows), self._step_bufs
+        if self._step_rows is None or not np.array_equal(rows, self._step_rows):
+            buf.np["theta"][:k] = self.hw.theta[rows]
+            self._step_rows = rows.copy()
+        buf.np["q"][:k], buf.np["qd"][:k], buf.np["tau"][:k] = q, qd, tau
+        v = buf.views(k)
+        self.dyn.rk4_step(v["theta"], v["q"], v["qd"], v["tau"], self._h, v["q_out"], v["qd_out"], self._work)
+        return buf.np["q_out"][:k].copy(), buf.np["qd_out"][:k].copy()
 
     def forward(self, rows: np.ndarray, q, qd, tau) -> tuple[np.ndarray, np.ndarray]:
         """``(qdd [k, n], H^-1 [k, n, n])`` of episodes ``rows`` at ``(q, qd, tau) [k, n]``."""
-        import warp as wp
-
-        def f(x):
-            return wp.array(np.ascontiguousarray(x, dtype=np.float64), dtype=wp.float64, device="cpu")
-
-        k, n = len(rows), self.hw.n
-        qdd, minv = wp.zeros((k, n), dtype=wp.float64), wp.zeros((k, n, n), dtype=wp.float64)
-        self.dyn.forward(f(self.hw.theta[rows]), f(q), f(qd), f(tau), qdd, minv)
-        return qdd.numpy(), minv.numpy()
+        k, buf = len(rows), self._fwd_bufs
+        buf.np["theta"][:k] = self.hw.theta[rows]
+        buf.np["q"][:k], buf.np["qd"][:k], buf.np["tau"][:k] = q, qd, tau
+        v = buf.views(k)
+        self.dyn.forward(v["theta"], v["q"], v["qd"], v["tau"], v["qdd"], v["minv"], self._work)
+        return buf.np["qdd"][:k].copy(), buf.np["minv"][:k].copy()
 
     def step(self, u_eff: np.ndarray, active: np.ndarray) -> None:
-        """One tick with the effective command ``u_eff [E, m]`` held; only ``active [E]`` episodes move."""
+        """One tick with the effective command ``u_eff [E, m]`` held; only ``active [E]`` episodes move
+        (and are evaluated)."""
         hw = self.hw
-        q, qd = self.q, self.qd
+        rows = np.flatnonzero(active)
+        q, qd = self.q[rows], self.qd[rows]
+        j = list(hw.joints)
         tau = np.zeros_like(q)
         for _ in range(hw.substeps):
             tau = np.zeros_like(q)
-            j = list(hw.joints)
-            tau[:, j] = hw.g_u[:, None] * u_eff - hw.g_v[:, None] * qd[:, j]
-            f, qd_f, stuck = friction_step(self, q, qd, tau)
-            q_new, qd_new = self._rk4(q, qd_f, tau + f)
-            q_new = np.where(stuck, q, q_new)
-            qd_new = np.where(stuck, 0.0, qd_new)
-            q = np.where(active[:, None], q_new, q)
-            qd = np.where(active[:, None], qd_new, qd)
-        self.q, self.qd, self.tau = q, qd, tau
+            tau[:, j] = hw.g_u[rows, None] * u_eff[rows] - hw.g_v[rows, None] * qd[:, j]
+            f, qd_f, stuck = friction_step(self, rows, q, qd, tau)
+            q_new, qd_new = self._rk4(rows, q, qd_f, tau + f)
+            q = np.where(stuck, q, q_new)
+            qd = np.where(stuck, 0.0, qd_new)
+        self.q, self.qd = self.q.copy(), self.qd.copy()
+        self.q[rows], self.qd[rows] = q, qd
+        self.tau = np.zeros_like(self.q)
+        self.tau[rows] = tau
 
 
 def _slip(v: np.ndarray, fs: np.ndarray, fc: np.ndarray, vs: np.ndarray) -> np.ndarray:
@@ -347,12 +373,13 @@ def _slip(v: np.ndarray, fs: np.ndarray, fc: np.ndarray, vs: np.ndarray) -> np.n
     return np.where(v > 0.0, -mag, mag)
 
 
-def friction_step(plant: FleetPlant, q: np.ndarray, qd: np.ndarray, tau: np.ndarray):
-    """:meth:`~hil_emulator.blocks.StickSlipFriction.resolve` on E episodes: ``(f, qd, stuck)``
-    ``[E, n]`` (friction, velocity with stuck joints zeroed, the stuck mask), the same law and the
-    same shrinking of the stuck set, with H^-1 and the accelerations from the batched forward kernel."""
+def friction_step(plant: FleetPlant, episodes: np.ndarray, q: np.ndarray, qd: np.ndarray, tau: np.ndarray):
+    """:meth:`~hil_emulator.blocks.StickSlipFriction.resolve` on the episodes ``episodes [k]`` at
+    ``(q, qd, tau) [k, n]``: ``(f, qd, stuck)`` ``[k, n]`` (friction, velocity with stuck joints zeroed,
+    the stuck mask), the same law and the same shrinking of the stuck set, with H^-1 and the
+    accelerations from the batched forward kernel."""
     hw = plant.hw
-    fs, fc, vs = hw.F_s, hw.F_c, hw.v_s
+    fs, fc, vs = hw.F_s[episodes], hw.F_c[episodes], hw.v_s[episodes]
     zone = (fs > 0.0) & (-hw.dv < qd) & (qd < hw.dv)
     qd_in = qd
     qd = np.where(zone, 0.0, qd)
@@ -362,7 +389,7 @@ def friction_step(plant: FleetPlant, q: np.ndarray, qd: np.ndarray, tau: np.ndar
     stuck = np.zeros_like(zone)
     rows = np.flatnonzero(zone.any(1))
     while len(rows):
-        qdd0, minv = plant.forward(rows, q[rows], qd[rows], tau[rows] + f[rows])
+        qdd0, minv = plant.forward(episodes[rows], q[rows], qd[rows], tau[rows] + f[rows])
         z = zone[rows]
         f_star = np.zeros_like(qdd0)
         for pattern in {tuple(r) for r in z.tolist()}:  # one solve per stuck set, as the law solves it
@@ -495,8 +522,8 @@ def run_fleet(
             overruns[rows[late]] += 1
             u_hold[rows[~late]] = u_cmd[rows[~late]]
         u_eff = faults.actuator(k, actuator.update(u_hold))
-        for i, reason in enumerate(safety_stops(hw, plant.q, plant.qd, u_cmd)):
-            if reason is not None and running[i]:
+        for i, reason in enumerate(safety_stops(hw, plant.q, plant.qd, u_cmd, running)):
+            if reason is not None:
                 running[i], ticks[i], reasons[i] = False, k, reason
                 events.append((i, k, "safety_stop", reason))
         us[k] = np.where(running[:, None], u_eff, 0.0)

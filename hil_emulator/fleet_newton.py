@@ -102,8 +102,13 @@ class NewtonFleetPlant(FleetPlant):
         self.worlds = NewtonWorlds(system, hw.tree, hw.theta)
         self.reset()
 
-    def _rk4(self, q, qd, tau) -> tuple[np.ndarray, np.ndarray]:
-        return rk4_step(self.worlds, q, qd, tau, DT / self.hw.substeps)
+    def _rk4(self, rows: np.ndarray, q, qd, tau) -> tuple[np.ndarray, np.ndarray]:
+        """One RK4 substep of episodes ``rows`` (every world is evaluated; the others at their current
+        state: a world's numbers do not depend on the others')."""
+        h = DT / self.hw.substeps
+        if len(rows) == self.hw.episodes:
+            return rk4_step(self.worlds, q, qd, tau, h)
+        return rk4_step(_WorldRows(self.worlds, rows, self.q, self.qd), q, qd, tau, h)
 
     def forward(self, rows: np.ndarray, q, qd, tau) -> tuple[np.ndarray, np.ndarray]:
         """``(qdd [k, n], H^-1 [k, n, n])`` of episodes ``rows`` (every world is evaluated; the others
@@ -114,3 +119,17 @@ class NewtonFleetPlant(FleetPlant):
         rhs = tf - c - g - self.worlds.damping * qdf
         qdd = np.linalg.solve(h, rhs[..., None])[..., 0]
         return qdd[rows], np.linalg.inv(h[rows])
+
+
+class _WorldRows:
+    """The worlds ``rows`` of :class:`NewtonWorlds` as a model of ``[k, n]`` states (``forward``), the
+    other worlds held at ``(q, qd) [E, n]`` with zero torque."""
+
+    def __init__(self, worlds: NewtonWorlds, rows: np.ndarray, q: np.ndarray, qd: np.ndarray):
+        self.worlds, self.rows, self.q, self.qd = worlds, rows, q, qd
+        self.n_dof = worlds.n_dof
+
+    def forward(self, q: np.ndarray, qd: np.ndarray, tau: np.ndarray) -> np.ndarray:
+        qf, qdf, tf = self.q.copy(), self.qd.copy(), np.zeros_like(self.q)
+        qf[self.rows], qdf[self.rows], tf[self.rows] = q, qd, tau
+        return self.worlds.forward(qf, qdf, tf)[self.rows]

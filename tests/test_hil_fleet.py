@@ -202,6 +202,34 @@ def test_newton_plant_fleet_follows_the_rigid_plant_fleet():
     assert np.abs(newton.q - rigid.q).max() < NEWTON_Q_TOL
 
 
+def test_newton_plant_fleet_evaluates_the_running_episodes_as_alone():
+    """Two of three episodes stop early; the third, on Newton's worlds, follows a fleet of itself alone
+    bit for bit (a stopped world is held, a running one's float32 numbers do not depend on the others)."""
+    from dataclasses import replace
+
+    from hil_emulator.fleet_newton import NewtonFleetPlant
+
+    system = load_system("furuta")
+    camp = _campaign()
+    built = [episode_hardware(system, camp, episode(camp, e)) for e in range(3)]
+    low = [np.array([2.0, 2.0]), np.array([50.0, 50.0]), np.array([3.0, 50.0])]  # rad/s: 0 and 2 stop
+    built = [
+        (replace(hw, safety=replace(hw.safety, qd_limits=v)), p)
+        for (hw, p), v in zip(built, low, strict=True)
+    ]
+    ctl = make_controller("energy", system.analytic(), default_hardware(system, seed=0, noise=True), "furuta")
+
+    def newton_fleet(parts):
+        fhw = FleetHardware.stack([b[0] for b in parts], [b[1] for b in parts])
+        plant = NewtonFleetPlant(fhw, system, np.zeros(2), np.zeros(2))
+        return run_fleet("furuta", fhw, fleet_controller(ctl, len(parts)), 0.2, np.zeros(2), plant=plant)
+
+    three, alone = newton_fleet(built), newton_fleet(built[1:2])
+    assert three.stop_reason[0] and three.stop_reason[1] is None and three.stop_reason[2]
+    np.testing.assert_array_equal(three.trace(1)[0], alone.trace(0)[0])
+    np.testing.assert_array_equal(three.trace(1)[2], alone.trace(0)[2])
+
+
 @pytest.mark.parametrize("name", ["delan-structured", "delan-structured-bare", "hnn-structured"])
 def test_learned_terms_batch_equals_the_protocol(name):
     from benchmarks.bench_controller import learned
