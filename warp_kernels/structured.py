@@ -59,8 +59,11 @@ class StructuredModel:
     # inverse run one thread per state with the lane vectors over a layer's rows (row_kernels),
     # instead of 16 states per lane vector of which all but B are padding (control-loop latency).
     row_path_max_states = 2
-    # ... and ``control`` (every controller quantity, either kind) with at most this many states.
-    row_control_max_states = 8
+    # ... and ``control`` (every controller quantity, either kind) with at most this many states (None:
+    # any number). One thread per state beats the lane-block pass at every batch measured, most in
+    # float64, the control views' precision (AMD EPYC, us a state, row / blocks: Furuta B = 9 17 / 58,
+    # B = 512 5.7 / 19.1; WAM B = 9 23 / 42, B = 512 10.9 / 10.3; float32 Furuta B = 512 2.3 / 2.5).
+    row_control_max_states: int | None = None
 
     def __init__(
         self,
@@ -324,7 +327,8 @@ class StructuredModel:
 
     def _row_control(self, n_states: int) -> bool:
         """Whether ``control`` runs on the single-state kernels (row_control_max_states)."""
-        return n_states <= self.row_control_max_states and self._row_shape()
+        limit = self.row_control_max_states
+        return (limit is None or n_states <= limit) and self._row_shape()
 
     def _row_workspace(self, n_states: int) -> RowWorkspace:
         key = (n_states, "row")
@@ -670,7 +674,7 @@ class StructuredModel:
         Inputs [S, B, n]: q, qd, qdd (for the inverse model), tau (for the forward model). ``outs``:
         qdd = H^-1 (tau - c - g), H qdd, c, g, tau = H qdd + c + g (each [S, B, n]), H [S, B, n, n],
         T = 1/2 qd^T H qd and V [S, B] (J). One launch per state on the single-state kernels
-        (B <= row_control_max_states, depth 2, width a multiple of 16), else the network pass in
+        (depth 2, width a multiple of 16; B <= row_control_max_states if set), else the network pass in
         lane blocks and one per-state launch."""
         b = self.check_state("q", q)
         for name, arr in (("qd", qd), ("qdd", qdd), ("tau", tau)):
