@@ -19,6 +19,7 @@ from hil_emulator.blocks import DT
 from hil_emulator.fleet import FleetHardware, FleetPlant
 from sim.integrate import rk4_step
 from sim.kinematic_tree import split_body_params
+from sim.newton_system import PassiveTerms
 
 
 class NewtonWorlds:
@@ -64,30 +65,36 @@ class NewtonWorlds:
         self.H = wp.zeros((e, n, n), dtype=float, device="cpu")
         self.c = wp.zeros(e * n, dtype=float, device="cpu")
         self.g = wp.zeros(e * n, dtype=float, device="cpu")
+        self._terms = PassiveTerms(model, self.state, self.H, self.g, self.c, masked=True)  # (captured)
 
-    def terms(self, q: np.ndarray, qd: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """H ``[E, n, n]``, c, g ``[E, n]`` (Newton's float32, as float64)."""
-        import newton
-
-        st = self.state
-        st.joint_q.assign(np.asarray(q, dtype=np.float32).reshape(-1))
-        st.joint_qd.assign(np.asarray(qd, dtype=np.float32).reshape(-1))
-        newton.eval_fk(self.model, st.joint_q, st.joint_qd, st)
-        newton.eval_inverse_dynamics_passive(
-            self.model, st, mass_matrix=self.H, gravity_force=self.g, coriolis_force=self.c
-        )
+    def terms(
+        self, q: np.ndarray, qd: np.ndarray, rows: np.ndarray | None = None
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """H ``[k, n, n]``, c, g ``[k, n]`` (Newton's float32, as float64) of the worlds ``rows`` (all:
+        None; the others are not evaluated) at ``(q, qd) [E, n]``."""
+        t = self._terms
+        t.q[:] = np.asarray(q, dtype=np.float32).reshape(-1)
+        t.qd[:] = np.asarray(qd, dtype=np.float32).reshape(-1)
+        t.mask[:] = rows is None
+        if rows is not None:
+            t.mask[rows] = True
+        t.run(with_coriolis=True)
         e, n = self.e, self.n
-        h = self.H.numpy().astype(np.float64)
+        sel = slice(None) if rows is None else rows
         return (
-            h,
-            self.c.numpy().reshape(e, n).astype(np.float64),
-            self.g.numpy().reshape(e, n).astype(np.float64),
+            self.H.numpy()[sel].astype(np.float64),
+            self.c.numpy().reshape(e, n)[sel].astype(np.float64),
+            self.g.numpy().reshape(e, n)[sel].astype(np.float64),
         )
 
-    def forward(self, q: np.ndarray, qd: np.ndarray, tau: np.ndarray) -> np.ndarray:
-        """qdd ``[E, n]`` = H^-1 (tau - c - g - D qd), solved in float64."""
-        h, c, g = self.terms(q, qd)
-        return np.linalg.solve(h, (tau - c - g - self.damping * qd)[..., None])[..., 0]
+    def forward(
+        self, q: np.ndarray, qd: np.ndarray, tau: np.ndarray, rows: np.ndarray | None = None
+    ) -> np.ndarray:
+        """qdd ``[k, n]`` = H^-1 (tau - c - g - D qd) of the worlds ``rows`` (all: None) at
+        ``(q, qd, tau) [E, n]``, solved in float64."""
+        h, c, g = self.terms(q, qd, rows)
+        sel = slice(None) if rows is None else rows
+        return np.linalg.solve(h, (tau[sel] - c - g - self.damping[sel] * qd[sel])[..., None])[..., 0]
 
 
 class NewtonFleetPlant(FleetPlant):
@@ -103,27 +110,26 @@ class NewtonFleetPlant(FleetPlant):
         self.reset()
 
     def _rk4(self, rows: np.ndarray, q, qd, tau) -> tuple[np.ndarray, np.ndarray]:
-        """One RK4 substep of episodes ``rows`` (every world is evaluated; the others at their current
-        state: a world's numbers do not depend on the others')."""
+        """One RK4 substep of episodes ``rows``: their worlds alone are evaluated (Newton's articulation
+        mask; a world's numbers do not depend on the others')."""
         h = DT / self.hw.substeps
         if len(rows) == self.hw.episodes:
             return rk4_step(self.worlds, q, qd, tau, h)
         return rk4_step(_WorldRows(self.worlds, rows, self.q, self.qd), q, qd, tau, h)
 
     def forward(self, rows: np.ndarray, q, qd, tau) -> tuple[np.ndarray, np.ndarray]:
-        """``(qdd [k, n], H^-1 [k, n, n])`` of episodes ``rows`` (every world is evaluated; the others
-        at their current state)."""
-        qf, qdf, tf = self.q.copy(), self.qd.copy(), np.zeros_like(self.q)
-        qf[rows], qdf[rows], tf[rows] = q, qd, tau
-        h, c, g = self.worlds.terms(qf, qdf)
-        rhs = tf - c - g - self.worlds.damping * qdf
-        qdd = np.linalg.solve(h, rhs[..., None])[..., 0]
-        return qdd[rows], np.linalg.inv(h[rows])
+        """``(qdd [k, n], H^-1 [k, n, n])`` of episodes ``rows`` at ``(q, qd, tau) [k, n]`` (their worlds
+        alone are evaluated)."""
+        qf, qdf = self.q.copy(), self.qd.copy()
+        qf[rows], qdf[rows] = q, qd
+        h, c, g = self.worlds.terms(qf, qdf, rows)
+        qdd = np.linalg.solve(h, (tau - c - g - self.worlds.damping[rows] * qd)[..., None])[..., 0]
+        return qdd, np.linalg.inv(h)
 
 
 class _WorldRows:
-    """The worlds ``rows`` of :class:`NewtonWorlds` as a model of ``[k, n]`` states (``forward``), the
-    other worlds held at ``(q, qd) [E, n]`` with zero torque."""
+    """The worlds ``rows`` of :class:`NewtonWorlds` as a model of ``[k, n]`` states (``forward``; the
+    other worlds are not evaluated)."""
 
     def __init__(self, worlds: NewtonWorlds, rows: np.ndarray, q: np.ndarray, qd: np.ndarray):
         self.worlds, self.rows, self.q, self.qd = worlds, rows, q, qd
@@ -132,4 +138,4 @@ class _WorldRows:
     def forward(self, q: np.ndarray, qd: np.ndarray, tau: np.ndarray) -> np.ndarray:
         qf, qdf, tf = self.q.copy(), self.qd.copy(), np.zeros_like(self.q)
         qf[self.rows], qdf[self.rows], tf[self.rows] = q, qd, tau
-        return self.worlds.forward(qf, qdf, tf)[self.rows]
+        return self.worlds.forward(qf, qdf, tf, self.rows)

@@ -192,6 +192,26 @@ def test_newton_worlds_take_each_episodes_parameters(system_name):
     assert np.abs(got - ref).max() <= NEWTON_FORWARD_RTOL * np.abs(ref).max()
 
 
+def test_newton_worlds_evaluate_selected_worlds_with_the_bits_of_all():
+    from hil_emulator.fleet_newton import NewtonWorlds
+
+    system = load_system("furuta")
+    camp = Campaign(seed=1, randomize={k: RANDOM[k] for k in ("mass", "length")})
+    built = [episode_hardware(system, camp, episode(camp, e)) for e in range(5)]
+    fhw = FleetHardware.stack([b[0] for b in built], [b[1] for b in built])
+    worlds = NewtonWorlds(system, fhw.tree, fhw.theta)
+    rng = np.random.default_rng(2)
+    q, qd, tau = (rng.uniform(-1, 1, (5, 2)) for _ in range(3))
+    rows = np.array([1, 4])
+    every = worlds.forward(q, qd, tau)  # (replayed from its second call on: run it twice)
+    every = worlds.forward(q, qd, tau)
+    some = worlds.forward(q, qd, tau, rows)
+    np.testing.assert_array_equal(some, every[rows])
+    h_some = worlds.terms(q, qd, rows)[0]
+    assert not worlds.H.numpy()[[0, 2, 3]].any()  # the others were not evaluated
+    np.testing.assert_array_equal(h_some, worlds.terms(q, qd)[0][rows])
+
+
 def test_newton_plant_fleet_follows_the_rigid_plant_fleet():
     from hil_emulator.fleet_newton import NewtonFleetPlant
 

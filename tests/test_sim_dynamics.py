@@ -264,3 +264,25 @@ def test_batches_larger_than_a_chunk_agree_with_single_evaluations():
     big = s.coriolis(q, qd)
     single = np.concatenate([s.coriolis(q[i : i + 1], qd[i : i + 1]) for i in range(0, 200, 37)])
     assert np.array_equal(big[::37], single)
+
+
+@pytest.mark.parametrize("name", SYSTEMS)
+def test_the_captured_newton_evaluation_is_its_launches_bit_for_bit(systems, name):
+    """NewtonSystem replays a captured graph of Newton's launches after its first evaluation: the
+    replay gives the plain launches' bits, state after state (Newton's scratch lives with the graph)."""
+    import gc
+
+    system = systems[name]
+    system.terms(*random_states(system, 8, seed=5)[:2])  # the first evaluation captures
+    t = system._replica(8).terms
+    for seed in range(3):
+        q, qd, _ = random_states(system, 8, seed=30 + seed)
+        t.q[:], t.qd[:] = q.reshape(-1), qd.reshape(-1)
+        t._launch(with_coriolis=True)  # plain launches
+        want = [a.numpy().copy() for a in (t.H, t.c, t.g, t.state.body_q)]
+        gc.collect()  # any scratch the graph did not hold would be freed (and reused) here
+        t.H.zero_(), t.c.zero_(), t.g.zero_()
+        got = system.terms(q, qd)
+        for key, w in zip(("H", "c", "g"), want[:3], strict=True):
+            np.testing.assert_array_equal(got[key], w.reshape(got[key].shape).astype(np.float64), err_msg=key)
+        np.testing.assert_array_equal(t.state.body_q.numpy(), want[3])
