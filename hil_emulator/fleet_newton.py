@@ -19,7 +19,6 @@ from hil_emulator.blocks import DT
 from hil_emulator.fleet import FleetHardware, FleetPlant
 from sim.integrate import rk4_step
 from sim.kinematic_tree import split_body_params
-from sim.newton_system import PassiveTerms
 
 
 class NewtonWorlds:
@@ -32,6 +31,7 @@ class NewtonWorlds:
         import warp as wp
 
         from sim.newton_options import apply_requested
+        from sim.newton_system import PassiveTerms
 
         apply_requested()
         e, nb, n = theta.shape[0], tree.n_bodies, tree.n_dof
