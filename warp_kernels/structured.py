@@ -59,10 +59,8 @@ class StructuredModel:
     # inverse run one thread per state with the lane vectors over a layer's rows (row_kernels),
     # instead of 16 states per lane vector of which all but B are padding (control-loop latency).
     row_path_max_states = 2
-    # ... and ``control`` (every controller quantity, either kind) with at most this many states (None:
-    # any number). One thread per state beats the lane-block pass at every batch measured, most in
-    # float64, the control views' precision (AMD EPYC, us a state, row / blocks: Furuta B = 9 17 / 58,
-    # B = 512 5.7 / 19.1; WAM B = 9 23 / 42, B = 512 10.9 / 10.3; float32 Furuta B = 512 2.3 / 2.5).
+    # ... and ``control`` with at most this many states (None: any): the row kernels beat the lane-block
+    # pass at every batch measured (float64 Furuta, us a state: 17 / 58 at B = 9, 5.7 / 19.1 at 512).
     row_control_max_states: int | None = None
 
     def __init__(
