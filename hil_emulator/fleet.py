@@ -350,6 +350,9 @@ class FleetPlant:
         (and are evaluated)."""
         hw = self.hw
         rows = np.flatnonzero(active)
+        if not len(rows):  # every episode stopped: nothing moves
+            self.tau = np.zeros_like(self.q)
+            return
         q, qd = self.q[rows], self.qd[rows]
         j = list(hw.joints)
         tau = np.zeros_like(q)

@@ -222,6 +222,29 @@ def test_newton_plant_fleet_follows_the_rigid_plant_fleet():
     assert np.abs(newton.q - rigid.q).max() < NEWTON_Q_TOL
 
 
+@pytest.mark.parametrize("plant", ["rigid", "newton"])
+def test_a_fleet_whose_every_episode_stopped_runs_to_the_end_frozen(plant):
+    from dataclasses import replace
+
+    from hil_emulator.fleet_newton import NewtonFleetPlant
+
+    system = load_system("furuta")
+    camp = _campaign()
+    built = [episode_hardware(system, camp, episode(camp, e)) for e in range(2)]
+    slow = np.array([2.0, 2.0])  # rad/s: both stop within the first swing
+    built = [(replace(hw, safety=replace(hw.safety, qd_limits=slow)), p) for hw, p in built]
+    ctl = make_controller("energy", system.analytic(), default_hardware(system, seed=0, noise=True), "furuta")
+    fhw = FleetHardware.stack([b[0] for b in built], [b[1] for b in built])
+    worlds = NewtonFleetPlant(fhw, system, np.zeros(2), np.zeros(2)) if plant == "newton" else None
+    res = run_fleet("furuta", fhw, fleet_controller(ctl, 2), SHORT_S, np.zeros(2), plant=worlds)
+    assert all(res.stop_reason) and res.ticks.max() < res.q.shape[0] - 1
+    for e in range(2):
+        q = res.trace(e)[0]
+        np.testing.assert_array_equal(
+            res.q[res.ticks[e] :, e], np.broadcast_to(q[-1], res.q[res.ticks[e] :, e].shape)
+        )
+
+
 def test_newton_plant_fleet_evaluates_the_running_episodes_as_alone():
     """Two of three episodes stop early; the third, on Newton's worlds, follows a fleet of itself alone
     bit for bit (a stopped world is held, a running one's float32 numbers do not depend on the others)."""
