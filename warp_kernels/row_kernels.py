@@ -9,16 +9,16 @@ so one state costs as much as sixteen. Here one thread evaluates one state, and 
 a layer's outputs instead: ``row_weights_kernel`` transposes the two hidden layers' weights to
 ``[S, in, out]``, read as ``[S, in, out / 16]`` lane vectors, so row group g of ``W x`` is a sum of
 broadcast multiply-adds ``x_i * W^T[i, g]`` over the inputs (no horizontal sums: ~3x faster than
-dot products of the rows). The value and the n tangents ``act'(z) W jx`` are 1 + n columns of one
-small matrix product: each weight load feeds CHUNK = 3 column accumulators (one sweep over the
+dot products of the rows). The value and the n tangents ``act'(z) W jx`` are 1 + n columns of one small
+matrix product: each weight load feeds CHUNK column accumulators (3 with AVX-512: one sweep over the
 weights for n = 2, two for n = 4, where one sweep per column re-streamed the weights from L2 1 + n
-times). The identity head (a few rows) takes lane-wise products of its rows (a zero-copy view), one
-horizontal sum per column. Per-state scratch, column 0 the value and column 1 + k its tangent along
-q_k: features ``x [S, B, 1 + n, n_in]``; hidden layers ``h0, h1 [S, B, 1 + n, G]`` lane vectors
-(``G = width / 16``). The head rows and their tangents are written in the layout of
-``unpack_blk_kernel`` (with the cached ``L_ii`` and sigmoid rows), then ``_control_state`` runs on
-them. Forward only. ``seed_mean_std_kernel`` reduces an all-seeds call over its seeds, in the same
-replay (an ensemble's tick).
+times; 2 with AVX2, whose 16 registers three spill). The identity head (a few rows) takes lane-wise
+products of its rows (a zero-copy view), one horizontal sum per column. Per-state scratch, column 0 the
+value and column 1 + k its tangent along q_k: features ``x [S, B, 1 + n, n_in]``; hidden layers ``h0, h1
+[S, B, 1 + n, G]`` lane vectors (``G = width / 16``). The head rows and their tangents are written in
+the layout of ``unpack_blk_kernel`` (with the cached ``L_ii`` and sigmoid rows), then ``_control_state``
+runs on them. Forward only. ``seed_mean_std_kernel`` reduces an all-seeds call over its seeds, in the
+same replay (an ensemble's tick).
 """
 
 from __future__ import annotations
@@ -165,7 +165,20 @@ def control_kernel(
 # A layer's value and its n tangents are 1 + n columns that share every weight: the kernels below sweep
 # the weights once per CHUNK columns (CHUNK accumulators per weight load) instead of once per column.
 # The last chunk repeats column n where 1 + n is not a multiple of CHUNK (it writes the same values).
-CHUNK = 3
+# CHUNK is what the vector registers hold: three 16-lane accumulators and the weights fit AVX-512's 32
+# registers; with AVX2's 16 they spill, and two per sweep are faster (AMD EPYC, one single-state call,
+# CHUNK 3 -> 2: WAM float64 10.6-11.0 -> 7.6-7.8 us, float32 5.2-5.4 -> 4.8-5.0; Furuta float64
+# 6.0-7.9 -> 5.3-5.5). Each column sums in the same order either way: the same bits.
+def _has_avx512() -> bool:
+    """Whether this CPU has AVX-512 (Linux: the ``avx512f`` flag of /proc/cpuinfo; False elsewhere)."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            return any(line.startswith("flags") and " avx512f" in line for line in f)
+    except OSError:
+        return False
+
+
+CHUNK = 3 if _has_avx512() else 2
 
 
 @wp.func
@@ -235,7 +248,8 @@ def _row_store(
     else:
         h_blk_out[s, b, c0, g] = wp.cw_mul(da, z0)
     h_blk_out[s, b, c1, g] = wp.cw_mul(da, z1)
-    h_blk_out[s, b, c2, g] = wp.cw_mul(da, z2)
+    if wp.static(CHUNK > 2):
+        h_blk_out[s, b, c2, g] = wp.cw_mul(da, z2)
     return da
 
 
@@ -264,7 +278,8 @@ def _row_layer_narrow(
                 w = wt_blk_in[s, i, g]
                 z0 = z0 + x_ws[s, b, c0, i] * w
                 z1 = z1 + x_ws[s, b, c1, i] * w
-                z2 = z2 + x_ws[s, b, c2, i] * w
+                if wp.static(CHUNK > 2):
+                    z2 = z2 + x_ws[s, b, c2, i] * w
             da = _row_store(s, b, g, c0, c1, c2, z0, z1, z2, da, act, h_blk_out)
 
 
@@ -292,12 +307,14 @@ def _row_layer_wide(
                 j = _nonneg(j_)
                 x0 = x_blk_in[s, b, c0, j]
                 x1 = x_blk_in[s, b, c1, j]
-                x2 = x_blk_in[s, b, c2, j]
+                if wp.static(CHUNK > 2):
+                    x2 = x_blk_in[s, b, c2, j]
                 for lane in range(wp.static(LANES)):
                     w = wt_blk_in[s, j * wp.static(LANES) + lane, g]
                     z0 = z0 + x0[lane] * w
                     z1 = z1 + x1[lane] * w
-                    z2 = z2 + x2[lane] * w
+                    if wp.static(CHUNK > 2):
+                        z2 = z2 + x2[lane] * w
             da = _row_store(s, b, g, c0, c1, c2, z0, z1, z2, da, act, h_blk_out)
 
 
@@ -331,19 +348,22 @@ def _row_head(
             w = w_blk_in[s, r, 0]
             a0 = wp.cw_mul(w, x_blk_in[s, b, c0, 0])
             a1 = wp.cw_mul(w, x_blk_in[s, b, c1, 0])
-            a2 = wp.cw_mul(w, x_blk_in[s, b, c2, 0])
+            if wp.static(CHUNK > 2):
+                a2 = wp.cw_mul(w, x_blk_in[s, b, c2, 0])
             for j_ in range(1, w_blk_in.shape[2]):
                 j = _nonneg(j_)
                 w = w_blk_in[s, r, j]
                 a0 = a0 + wp.cw_mul(w, x_blk_in[s, b, c0, j])
                 a1 = a1 + wp.cw_mul(w, x_blk_in[s, b, c1, j])
-                a2 = a2 + wp.cw_mul(w, x_blk_in[s, b, c2, j])
+                if wp.static(CHUNK > 2):
+                    a2 = a2 + wp.cw_mul(w, x_blk_in[s, b, c2, j])
             if c0 == 0:
                 head_out[s, b, r] = b_in[s, r] + _lane_sum(a0)
             else:
                 jhead_out[s, b, c0 - 1, r] = _lane_sum(a0)
             jhead_out[s, b, c1 - 1, r] = _lane_sum(a1)
-            jhead_out[s, b, c2 - 1, r] = _lane_sum(a2)
+            if wp.static(CHUNK > 2):
+                jhead_out[s, b, c2 - 1, r] = _lane_sum(a2)
 
 
 @wp.func
