@@ -36,14 +36,9 @@ _DEVICE = "cpu"
 
 @dataclass
 class _Replica:
-    """A Newton model with ``k`` copies of the articulation and its work buffers."""
+    """A Newton model with ``k`` copies of the articulation and its evaluation (buffers included)."""
 
     k: int
-    model: newton.Model
-    state: newton.State
-    H: wp.array
-    c: wp.array
-    g: wp.array
     terms: PassiveTerms
     body_com: np.ndarray  # [k * bodies, 3]
     body_mass: np.ndarray  # [k * bodies]
@@ -166,18 +161,12 @@ class NewtonSystem:
             n = self.n_dof
             if model.joint_dof_count != k * n or model.joint_coord_count != k * n:
                 raise ValueError(f"{self.name}: only 1-DoF joints with one coordinate are supported")
-            state = model.state()
             H = wp.zeros((k, n, n), dtype=float, device=_DEVICE)
             c = wp.zeros(k * n, dtype=float, device=_DEVICE)
             g = wp.zeros(k * n, dtype=float, device=_DEVICE)
             self._replicas[k] = _Replica(
                 k=k,
-                model=model,
-                state=state,
-                H=H,
-                c=c,
-                g=g,
-                terms=PassiveTerms(model, state, H, g, c),
+                terms=PassiveTerms(model, model.state(), H, g, c),
                 body_com=model.body_com.numpy().astype(np.float64),
                 body_mass=model.body_mass.numpy().astype(np.float64),
                 gravity=np.asarray(model.gravity.numpy(), dtype=np.float64).reshape(-1, 3)[0],
@@ -195,13 +184,13 @@ class NewtonSystem:
         t.qd[b * n :] = 0.0
         t.run(with_coriolis=qd is not None)
         out = {
-            "H": r.H.numpy()[:b].astype(np.float64),
-            "g": r.g.numpy().reshape(k, n)[:b].astype(np.float64),
+            "H": t.H.numpy()[:b].astype(np.float64),
+            "g": t.g.numpy().reshape(k, n)[:b].astype(np.float64),
         }
         if qd is not None:
-            out["c"] = r.c.numpy().reshape(k, n)[:b].astype(np.float64)
+            out["c"] = t.c.numpy().reshape(k, n)[:b].astype(np.float64)
         if want_energy:
-            body_q = r.state.body_q.numpy().astype(np.float64)
+            body_q = t.state.body_q.numpy().astype(np.float64)
             com_w = body_q[:, :3] + _quat_rotate(body_q[:, 3:], r.body_com)
             v = -(r.body_mass * (com_w @ r.gravity)).reshape(k, -1).sum(axis=1)
             out["V"] = v[:b]
