@@ -216,13 +216,15 @@ def friction_force(qd, coefficients: dict, v_eps: float, sign: str = "tanh"):
     numpy array, a torch tensor or a Python float ``qd`` (one joint: float coefficients);
     ``coefficients`` (``viscous``, ``coulomb``, ``stiction``, ``stribeck_velocity``, of
     :meth:`StackedFriction.coefficients`; absent terms are off) broadcast against qd; ``s`` is
-    :func:`smooth_sign` of width ``v_eps`` and shape ``sign``."""
-    scalar = isinstance(qd, float)
-    tensor = not scalar and isinstance(qd, torch.Tensor)
+    :func:`smooth_sign` of width ``v_eps`` and shape ``sign``. A float is :func:`friction_force_at`'s
+    (the one float implementation: a controller's tick evaluates it for all joints at once)."""
+    if isinstance(qd, float):
+        return friction_force_at([qd], [joint_friction_terms(coefficients)], v_eps, sign, 1.0)[0]
+    tensor = isinstance(qd, torch.Tensor)
     f = None
     amp = coefficients.get("coulomb")
     if "stiction" in coefficients:
-        exp = math.exp if scalar else torch.exp if tensor else np.exp
+        exp = torch.exp if tensor else np.exp
         st = coefficients["stiction"] * exp(-((qd / coefficients["stribeck_velocity"]) ** 2))
         amp = st if amp is None else amp + st
     if amp is not None:
@@ -230,7 +232,7 @@ def friction_force(qd, coefficients: dict, v_eps: float, sign: str = "tanh"):
     if "viscous" in coefficients:
         f = coefficients["viscous"] * qd if f is None else f + coefficients["viscous"] * qd
     if f is None:
-        return 0.0 if scalar else torch.zeros_like(qd) if tensor else np.zeros_like(qd)
+        return torch.zeros_like(qd) if tensor else np.zeros_like(qd)
     return f
 
 
@@ -251,9 +253,9 @@ def joint_friction_terms(coefficients: dict) -> tuple[float | None, float | None
 def friction_force_at(
     qd: Sequence[float], joints: Sequence[tuple], v_eps: float, sign: str, scale: float
 ) -> list[float]:
-    """``scale * f(qd_j)`` for the joints of one state, Python floats in and out: :func:`friction_force`'s
-    float path, operation for operation (the same bits), with its dispatch and :func:`smooth_sign`'s
-    checks done once per call instead of once per joint (a controller's tick). ``joints``: one
+    """``scale * f(qd_j)`` for the joints of one state, Python floats in and out: the law of
+    :func:`friction_force` (its operations, math's exp and tanh), with :func:`smooth_sign`'s checks done
+    once per call, not once per joint (a controller's tick). ``joints``: one
     :func:`joint_friction_terms` tuple per joint."""
     smooth_sign(0.0, v_eps, sign)  # the checks (a bad width or shape raises here)
     cube = sign == "tanh3"
