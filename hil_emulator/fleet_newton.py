@@ -70,17 +70,16 @@ class NewtonWorlds:
     def terms(
         self, q: np.ndarray, qd: np.ndarray, rows: np.ndarray | None = None
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """H ``[k, n, n]``, c, g ``[k, n]`` (Newton's float32, as float64) of the worlds ``rows`` (all:
-        None; the others are not evaluated) at ``(q, qd) [E, n]``."""
+        """H ``[k, n, n]``, c, g ``[k, n]`` (Newton's float32, as float64) of the worlds ``rows`` at their
+        states ``(q, qd) [k, n]`` (all E worlds: None); the other worlds are not evaluated."""
         t = self._terms
-        t.q[:] = np.asarray(q, dtype=np.float32).reshape(-1)
-        t.qd[:] = np.asarray(qd, dtype=np.float32).reshape(-1)
+        sel = slice(None) if rows is None else rows
+        t.q.reshape(self.e, self.n)[sel] = np.asarray(q, dtype=np.float32)
+        t.qd.reshape(self.e, self.n)[sel] = np.asarray(qd, dtype=np.float32)
         t.mask[:] = rows is None
-        if rows is not None:
-            t.mask[rows] = True
+        t.mask[sel] = True
         t.run(with_coriolis=True)
         e, n = self.e, self.n
-        sel = slice(None) if rows is None else rows
         return (
             self.H.numpy()[sel].astype(np.float64),
             self.c.numpy().reshape(e, n)[sel].astype(np.float64),
@@ -90,11 +89,11 @@ class NewtonWorlds:
     def forward(
         self, q: np.ndarray, qd: np.ndarray, tau: np.ndarray, rows: np.ndarray | None = None
     ) -> np.ndarray:
-        """qdd ``[k, n]`` = H^-1 (tau - c - g - D qd) of the worlds ``rows`` (all: None) at
-        ``(q, qd, tau) [E, n]``, solved in float64."""
+        """qdd ``[k, n]`` = H^-1 (tau - c - g - D qd) of the worlds ``rows`` (all: None) at their
+        ``(q, qd, tau) [k, n]``, solved in float64."""
         h, c, g = self.terms(q, qd, rows)
-        sel = slice(None) if rows is None else rows
-        return np.linalg.solve(h, (tau[sel] - c - g - self.damping[sel] * qd[sel])[..., None])[..., 0]
+        damping = self.damping if rows is None else self.damping[rows]
+        return np.linalg.solve(h, (tau - c - g - damping * qd)[..., None])[..., 0]
 
 
 class NewtonFleetPlant(FleetPlant):
@@ -115,27 +114,23 @@ class NewtonFleetPlant(FleetPlant):
         h = DT / self.hw.substeps
         if len(rows) == self.hw.episodes:
             return rk4_step(self.worlds, q, qd, tau, h)
-        return rk4_step(_WorldRows(self.worlds, rows, self.q, self.qd), q, qd, tau, h)
+        return rk4_step(_WorldRows(self.worlds, rows), q, qd, tau, h)
 
     def forward(self, rows: np.ndarray, q, qd, tau) -> tuple[np.ndarray, np.ndarray]:
         """``(qdd [k, n], H^-1 [k, n, n])`` of episodes ``rows`` at ``(q, qd, tau) [k, n]`` (their worlds
         alone are evaluated)."""
-        qf, qdf = self.q.copy(), self.qd.copy()
-        qf[rows], qdf[rows] = q, qd
-        h, c, g = self.worlds.terms(qf, qdf, rows)
+        h, c, g = self.worlds.terms(q, qd, rows)
         qdd = np.linalg.solve(h, (tau - c - g - self.worlds.damping[rows] * qd)[..., None])[..., 0]
         return qdd, np.linalg.inv(h)
 
 
 class _WorldRows:
-    """The worlds ``rows`` of :class:`NewtonWorlds` as a model of ``[k, n]`` states (``forward``; the
-    other worlds are not evaluated)."""
+    """The worlds ``rows`` of :class:`NewtonWorlds` as a model of their ``[k, n]`` states (``forward``;
+    the other worlds are not evaluated)."""
 
-    def __init__(self, worlds: NewtonWorlds, rows: np.ndarray, q: np.ndarray, qd: np.ndarray):
-        self.worlds, self.rows, self.q, self.qd = worlds, rows, q, qd
+    def __init__(self, worlds: NewtonWorlds, rows: np.ndarray):
+        self.worlds, self.rows = worlds, rows
         self.n_dof = worlds.n_dof
 
     def forward(self, q: np.ndarray, qd: np.ndarray, tau: np.ndarray) -> np.ndarray:
-        qf, qdf, tf = self.q.copy(), self.qd.copy(), np.zeros_like(self.q)
-        qf[self.rows], qdf[self.rows], tf[self.rows] = q, qd, tau
-        return self.worlds.forward(qf, qdf, tf, self.rows)
+        return self.worlds.forward(q, qd, tau, self.rows)

@@ -205,9 +205,9 @@ def test_newton_worlds_evaluate_selected_worlds_with_the_bits_of_all():
     rows = np.array([1, 4])
     every = worlds.forward(q, qd, tau)  # (replayed from its second call on: run it twice)
     every = worlds.forward(q, qd, tau)
-    some = worlds.forward(q, qd, tau, rows)
+    some = worlds.forward(q[rows], qd[rows], tau[rows], rows)
     np.testing.assert_array_equal(some, every[rows])
-    h_some = worlds.terms(q, qd, rows)[0]
+    h_some = worlds.terms(q[rows], qd[rows], rows)[0]
     assert not worlds.H.numpy()[[0, 2, 3]].any()  # the others were not evaluated
     np.testing.assert_array_equal(h_some, worlds.terms(q, qd)[0][rows])
 
