@@ -77,22 +77,20 @@ def cached_tree(spec, build: Callable[[], KinematicTree]) -> KinematicTree:
 
 def _read(path: Path) -> KinematicTree | None:
     try:
-        with open(path, "rb") as f, np.load(f, allow_pickle=False) as z:  # (own handle: closed on errors)
+        with open(path, "rb") as fh, np.load(fh, allow_pickle=False) as z:  # (own handle: closed on errors)
             return KinematicTree(
                 name=str(z["name"]),
                 kinds=tuple(str(k) for k in z["kinds"]),
-                **{f: tuple(int(x) for x in z[f]) for f in _INTS},
-                **{f: np.array(z[f], dtype=np.float64) for f in _ARRAYS},
+                **{name: tuple(int(x) for x in z[name]) for name in _INTS},
+                **{name: np.array(z[name], dtype=np.float64) for name in _ARRAYS},
             )
-    except FileNotFoundError:
+    except _UNREADABLE:  # missing (OSError) or damaged: rebuilt and rewritten by the caller
         return None
-    except _UNREADABLE:
-        return None  # rebuilt and rewritten by the caller
 
 
 def _write(path: Path, tree: KinematicTree) -> None:
-    fields = {f: np.asarray(getattr(tree, f), dtype=np.int64) for f in _INTS}
-    fields |= {f: np.asarray(getattr(tree, f), dtype=np.float64) for f in _ARRAYS}
+    fields = {name: np.asarray(getattr(tree, name), dtype=np.int64) for name in _INTS}
+    fields |= {name: np.asarray(getattr(tree, name), dtype=np.float64) for name in _ARRAYS}
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=".npz")

@@ -59,9 +59,6 @@ class StructuredModel:
     # inverse run one thread per state with the lane vectors over a layer's rows (row_kernels),
     # instead of 16 states per lane vector of which all but B are padding (control-loop latency).
     row_path_max_states = 2
-    # ... and ``control`` with at most this many states (None: any): the row kernels beat the lane-block
-    # pass at every batch measured (float64 Furuta, us a state: 17 / 58 at B = 9, 5.7 / 19.1 at 512).
-    row_control_max_states: int | None = None
 
     def __init__(
         self,
@@ -324,9 +321,10 @@ class StructuredModel:
         return sp.depth == 2 and sp.width % NK.LANES == 0 and sp.n_in <= sp.width
 
     def _row_control(self, n_states: int) -> bool:
-        """Whether ``control`` runs on the single-state kernels (row_control_max_states)."""
-        limit = self.row_control_max_states
-        return (limit is None or n_states <= limit) and self._row_shape()
+        """Whether ``control`` runs on the single-state kernels: at any batch, where the shape allows (they
+        beat the lane-block pass at every batch measured; float64 Furuta, us a state, row / blocks: 17 /
+        58 at B = 9, 5.7 / 19.1 at B = 512)."""
+        return self._row_shape()
 
     def _row_workspace(self, n_states: int) -> RowWorkspace:
         key = (n_states, "row")
@@ -672,7 +670,7 @@ class StructuredModel:
         Inputs [S, B, n]: q, qd, qdd (for the inverse model), tau (for the forward model). ``outs``:
         qdd = H^-1 (tau - c - g), H qdd, c, g, tau = H qdd + c + g (each [S, B, n]), H [S, B, n, n],
         T = 1/2 qd^T H qd and V [S, B] (J). One launch per state on the single-state kernels
-        (depth 2, width a multiple of 16; B <= row_control_max_states if set), else the network pass in
+        (depth 2, width a multiple of 16: _row_control), else the network pass in
         lane blocks and one per-state launch."""
         b = self.check_state("q", q)
         for name, arr in (("qd", qd), ("qdd", qdd), ("tau", tau)):
