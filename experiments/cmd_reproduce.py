@@ -9,7 +9,7 @@ def register(sub) -> None:
     mp = rsub.add_parser("model-prediction", help="2-link pendulum: character and uniform sets, all models")
     mp.add_argument("--quick", action="store_true", help="small budgets (< 10 min on 2 cores)")
     mp.add_argument("--out", required=True, help="run folder (metrics.json, report.md, PNG figures)")
-    mp.add_argument("--seeds", type=int, default=10)
+    mp.add_argument("--seeds", type=int, default=None, help="seeds per model (default: 10; 3 with --quick)")
     mp.add_argument("--models", default=None, help="comma-separated subset of the models")
     mp.add_argument("--datasets", default=None, help="comma-separated subset: character,uniform")
     mp.add_argument("--no-progress", action="store_true")

@@ -130,9 +130,18 @@ def full_preset(seeds: int = 10) -> Preset:
     )
 
 
-def quick_preset(seeds: int = 10) -> Preset:
-    """Budgets sized for < 10 min on 2 free cores: a short Adam phase at a raised learning rate, then a
-    short L-BFGS refinement; a 10k-sample uniform set."""
+QUICK_SEEDS = 3  # the quick preset's default: its 10-minute budget buys converged structured models
+
+
+def quick_preset(seeds: int = QUICK_SEEDS) -> Preset:
+    """Budgets sized for <= 10 min on 2 free cores (3 seeds by default): a short Adam phase at a
+    raised learning rate, then the L-BFGS refinement the structured models need to come within 10x
+    of the paper's tau nMSE. Held-out tau nMSE, mean of 3 seeds (AMD EPYC): character set, DeLaN
+    4.0e-7 after 1500 iterations, HNN 4.4e-7 after 1500 and 6.5e-8 after 3000; uniform set (10k
+    samples, L-BFGS on a 2,500-sample subset), DeLaN 5.5e-6 / HNN 6.3e-6 after 1500 and 9.9e-7 /
+    1.5e-6 after 3000. Every curve still falls ~3x per 1.6x iterations there: the budget, not the
+    model, sets these values. The black-box Lagrangian trains on the structured DeLaN's character
+    budget, as in the full preset, and on 1500 iterations of the uniform subset."""
     return Preset(
         "quick",
         seeds,
@@ -141,9 +150,10 @@ def quick_preset(seeds: int = 10) -> Preset:
             "uniform": _per_model(15, hnn_blackbox=10, ffnn=40),
         },
         refine={
-            "character": _per_model(100, hnn_blackbox=60),
-            "uniform": _per_model(30, hnn_blackbox=10),
+            "character": _per_model(1500, hnn_structured=2500, hnn_blackbox=60, ffnn=100),
+            "uniform": _per_model(2500, delan_blackbox=1500, hnn_blackbox=10, ffnn=30),
         },
+        refine_samples={"uniform": 2500},
         lr=1e-2,
         lr_schedule="cosine",
         lr_min=1e-3,
@@ -368,7 +378,7 @@ def _train_parallel(
 def run(
     out_dir: str | Path,
     quick: bool = False,
-    seeds: int = 10,
+    seeds: int | None = None,
     models=MODELS,
     datasets=DATASETS,
     progress: bool = True,
@@ -387,7 +397,8 @@ def run(
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    preset = preset or (quick_preset(seeds) if quick else full_preset(seeds))
+    if preset is None:  # seeds None: the preset's default (10; QUICK_SEEDS with quick)
+        preset = quick_preset(seeds or QUICK_SEEDS) if quick else full_preset(seeds or 10)
     t_start = time.time()
     system = sim.load_system("pendulum2", damping=False)
     truth = system.analytic()

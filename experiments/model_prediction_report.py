@@ -132,11 +132,20 @@ def _curves(timings: dict, ds: str) -> dict:
     return {m: t["budget_curve"] for m, t in timings.get(ds, {}).items() if t.get("budget_curve")}
 
 
+def _seed_stat(fn, values: np.ndarray, axis=None) -> np.ndarray:
+    """``fn`` (a nan-aware numpy reduction) over the seeds; NaN, without numpy's all-NaN warning, where
+    no seed has a value (a black-box model whose every seed diverged at that step)."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        return fn(values, axis=axis)
+
+
 def _median_curve(points: list) -> tuple[np.ndarray, np.ndarray]:
     """(steps, median over seeds of the metric) of one phase's [[step, per-seed], ...]."""
     if not points:
         return np.zeros(0), np.zeros(0)
-    return np.array([p[0] for p in points], dtype=float), np.array([np.nanmedian(p[1]) for p in points])
+    med = [_seed_stat(np.nanmedian, np.asarray(p[1], dtype=float)) for p in points]
+    return np.array([p[0] for p in points], dtype=float), np.array(med, dtype=float)
 
 
 def budget_section(timings: dict) -> list[str]:
@@ -170,7 +179,7 @@ def budget_section(timings: dict) -> list[str]:
                     cells += ["–", "–"]
                     continue
                 p = plateau(st, va)
-                cells += [f"{va[-1]:.1e}", f"{p['ratio']:.2f}" if np.isfinite(p["ratio"]) else "–"]
+                cells += [f"{va[-1]:.1e}", f"{p['ratio']:.2g}" if np.isfinite(p["ratio"]) else "–"]
                 last_flat = p["flat"]
             verdict = (
                 "flat"
@@ -196,7 +205,8 @@ def budget_figure(ds: str, curves: dict) -> Figure:
             st, med = _median_curve(pts)
             vals = np.array([p[1] for p in pts], dtype=float)
             ax.plot(st, med, color=COLORS.get(name), marker=".", lw=1, label=name)
-            ax.fill_between(st, np.nanmin(vals, 1), np.nanmax(vals, 1), color=COLORS.get(name), alpha=0.15)
+            lo, hi = _seed_stat(np.nanmin, vals, 1), _seed_stat(np.nanmax, vals, 1)
+            ax.fill_between(st, lo, hi, color=COLORS.get(name), alpha=0.15)
         ax.set_xscale("log")
         ax.set_yscale("log")
         ax.set_xlabel(label)
