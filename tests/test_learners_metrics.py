@@ -219,3 +219,20 @@ def test_nmse_of_a_seed_without_a_valid_prediction_is_nan():
     var = np.var(target, axis=0)
     assert got[0] == pytest.approx(np.mean(0.01 / var), rel=1e-12) and np.isnan(got[1])
     assert summarize(got)["per_seed"][1] is None and summarize(got)["mean"] == got[0]
+
+
+def test_budget_report_takes_a_step_where_every_seed_diverged():
+    """A budget point at which no seed has a value (a diverged black-box model) gives a NaN median,
+    no numpy warning (warnings are errors here), and the table and the figure still come out; the
+    tail keeps two significant digits however steep the fall."""
+    nan = float("nan")
+    curve = {
+        "adam": [[1, [1.0, 2.0]], [2, [nan, nan]], [4, [0.5, 0.7]], [8, [0.4, 0.6]]],
+        "lbfgs": [[1, [1e-2, 1e-2]], [10, [1e-3, 1e-3]], [100, [1.2e-6, 1.2e-6]]],
+    }
+    timings = {"character": {"hnn-blackbox": {"budget_curve": curve}}}
+    steps, med = mpr._median_curve(curve["adam"])
+    assert np.isnan(med[1]) and med[0] == pytest.approx(1.5)
+    row = [line for line in mpr.budget_section(timings) if line.startswith("| black-box Hamiltonian")][0]
+    assert "| 0.0012 |" in row  # 1.2e-6 / 1e-3 over the last half of the L-BFGS log budget (10 .. 100)
+    mpr.budget_figure("character", mpr._curves(timings, "character"))
