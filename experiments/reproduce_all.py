@@ -31,6 +31,10 @@ EXPERIMENTS: dict[str, str] = {
     "inverse-dynamics-control": "experiments.inverse_dynamics_control",
     "energy-control": "experiments.energy_control",
 }
+# modules whose run() trains in several processes, and its keyword for their count, which is given the
+# run's worker count (the model prediction's ~1200 core-seconds of quick training would otherwise run on
+# one core, the other idle once the control experiments end)
+PROCESS_OPTION: dict[str, str] = {"experiments.model_prediction": "workers"}
 POLL_S = 1.0  # s between the driver's looks at the workers' progress files
 PROGRESS_FILE = "progress.json"
 WORKER_LOG = "worker.log"
@@ -50,27 +54,29 @@ def _done(folder: Path, quick: bool) -> bool:
     return isinstance(info, dict) and info.get("quick") == quick
 
 
-def run_experiment(name: str, module: str, out: str, quick: bool, report=None) -> dict:
-    """Run experiment ``name`` (``module.run``) into ``out/name`` and stamp it done; returns its
-    metrics. ``report`` (default: ``out/name/progress.json``) receives its progress."""
+def run_experiment(name: str, module: str, out: str, quick: bool, report=None, options=None) -> dict:
+    """Run experiment ``name`` (``module.run``, given ``options`` as keywords) into ``out/name`` and
+    stamp it done; returns its metrics. ``report`` (default: ``out/name/progress.json``) receives its
+    progress."""
     folder = Path(out) / name
     folder.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     report = report or FileSink(folder / PROGRESS_FILE)
-    metrics = importlib.import_module(module).run(folder, quick=quick, progress=False, report=report)
+    run = importlib.import_module(module).run
+    metrics = run(folder, quick=quick, progress=False, report=report, **(options or {}))
     wall = time.perf_counter() - t0
     write_text_atomic(folder / "done.json", json.dumps({"quick": quick, "wall_s": wall}))
     return metrics
 
 
-def run_experiment_logged(name: str, module: str, out: str, quick: bool) -> dict:
+def run_experiment_logged(name: str, module: str, out: str, quick: bool, options=None) -> dict:
     """:func:`run_experiment` with this process's output in ``out/name/worker.log`` (Ray workers)."""
     from experiments.cli import configure_process
     from experiments.ray_engine import task_log
 
     configure_process()  # a Ray worker is a process of its own
     with task_log(Path(out) / name / WORKER_LOG):
-        return run_experiment(name, module, out, quick)
+        return run_experiment(name, module, out, quick, options=options)
 
 
 def run_all(
@@ -86,7 +92,8 @@ def run_all(
     """Run every experiment into ``out/<name>`` (those already done there are skipped
     unless ``overwrite``) and write the combined report; returns the combined metrics.
     ``experiments``: name -> module with ``run(folder, quick, progress, report)`` (default
-    :data:`EXPERIMENTS`, the paper's).
+    :data:`EXPERIMENTS`, the paper's). ``workers``: Ray's workers for a local instance, and the
+    processes of the experiments that train in several (:data:`PROCESS_OPTION`).
 
     Raises:
         ExperimentError: an unknown engine, or an experiment failed (the others still ran).
@@ -100,23 +107,24 @@ def run_all(
     todo = [n for n in names if overwrite or not _done(out / n, quick)]
     for name in sorted(set(names) - set(todo)):
         log(f"{name}: already done in {out / name}")
+    options = {n: {PROCESS_OPTION[experiments[n]]: workers} for n in todo if experiments[n] in PROCESS_OPTION}
     if engine == "local":
-        errors = _run_local({n: experiments[n] for n in todo}, out, quick, log)
+        errors = _run_local({n: experiments[n] for n in todo}, out, quick, log, options)
     else:
-        errors = _run_ray({n: experiments[n] for n in todo}, out, quick, workers, address, log)
+        errors = _run_ray({n: experiments[n] for n in todo}, out, quick, workers, address, log, options)
     summary = write_summary(out, names, quick)
     if errors:
         raise ExperimentError("; ".join(f"{n} failed: {e}" for n, e in errors.items()))
     return summary
 
 
-def _run_local(todo: dict[str, str], out: Path, quick: bool, log) -> dict[str, str]:
+def _run_local(todo: dict[str, str], out: Path, quick: bool, log, options: dict) -> dict[str, str]:
     errors: dict[str, str] = {}
     for i, name in enumerate(todo):
         log(f"{name}: running ({'quick' if quick else 'full'}) in this process")
         with progress_bar(name, total=1.0, position=0) as bar:
             try:
-                run_experiment(name, todo[name], str(out), quick, report=BarSink(bar))
+                run_experiment(name, todo[name], str(out), quick, BarSink(bar), options.get(name))
             except DelanError as exc:  # a user-facing failure: report it, run the other experiments
                 errors[name] = f"{type(exc).__name__}: {exc}"
         log(f"{name}: {'failed' if name in errors else 'done'} ({i + 1}/{len(todo)})")
@@ -134,7 +142,9 @@ def _worker_failure(exc: BaseException, log_path: Path) -> str:
     return f"{task_failure(exc)} (log: {log_path})"
 
 
-def _run_ray(todo: dict[str, str], out: Path, quick: bool, workers: int, address: str | None, log) -> dict:
+def _run_ray(
+    todo: dict[str, str], out: Path, quick: bool, workers: int, address: str | None, log, options: dict
+) -> dict:
     from experiments.ray_engine import start_ray
 
     ray = start_ray(workers, address)
@@ -142,7 +152,10 @@ def _run_ray(todo: dict[str, str], out: Path, quick: bool, workers: int, address
     for name in todo:  # a stale progress file from an earlier run would show as this run's progress
         (out / name / PROGRESS_FILE).unlink(missing_ok=True)
         log(f"{name}: submitted to Ray; its output goes to {out / name / WORKER_LOG}")
-    refs = {remote.remote(name, module, str(out.resolve()), quick): name for name, module in todo.items()}
+    refs = {
+        remote.remote(name, module, str(out.resolve()), quick, options.get(name)): name
+        for name, module in todo.items()
+    }
     bars = {name: progress_bar(name, total=1.0, position=i) for i, name in enumerate(todo)}
     errors: dict[str, str] = {}
     waiting = list(refs)

@@ -79,3 +79,25 @@ def test_local_reproduce_shows_the_experiments_bar_and_writes_the_report(tmp_pat
     assert "## Tiny" in (tmp_path / "out" / "report.md").read_text()
     R.run_all(tmp_path / "out", quick=True, engine="local", log=lines.append, experiments=tiny)  # skipped
     assert lines[-1] == f"tiny: already done in {tmp_path / 'out' / 'tiny'}"
+
+
+PARALLEL_EXPERIMENT = """
+    import json
+
+    def run(folder, quick, progress, report, processes=1):
+        (folder / "metrics.json").write_text(json.dumps({"processes": processes}))
+        return {"processes": processes}
+"""
+
+
+def test_reproduce_gives_an_experiment_that_trains_in_processes_the_run_s_workers(tmp_path, monkeypatch):
+    """An experiment listed in PROCESS_OPTION gets the run's worker count under its keyword (the model
+    prediction trains in that many processes); the others are called without it."""
+    (tmp_path / "parallel_experiment.py").write_text(textwrap.dedent(PARALLEL_EXPERIMENT))
+    (tmp_path / "tiny_experiment.py").write_text(textwrap.dedent(TINY_EXPERIMENT))
+    monkeypatch.syspath_prepend(str(tmp_path))
+    monkeypatch.setitem(R.PROCESS_OPTION, "parallel_experiment", "processes")
+    both = {"par": "parallel_experiment", "tiny": "tiny_experiment"}
+    metrics = R.run_all(tmp_path / "out", quick=True, engine="local", workers=3, log=print, experiments=both)
+    assert metrics["par"] == {"processes": 3} and metrics["tiny"]["score"] == 0.5
+    assert R.PROCESS_OPTION["experiments.model_prediction"] == "workers"
