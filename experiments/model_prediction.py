@@ -130,7 +130,7 @@ def full_preset(seeds: int = 10) -> Preset:
     )
 
 
-QUICK_SEEDS = 3  # the quick preset's default: its 10-minute budget buys converged structured models
+QUICK_SEEDS = 3  # the quick preset's default: its 10 minutes go to the structured models' L-BFGS phase
 
 
 def quick_preset(seeds: int = QUICK_SEEDS) -> Preset:
