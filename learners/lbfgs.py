@@ -2,19 +2,29 @@
 
 Every parameter tensor carries the seed axis first (``[S, ...]``) and the objective returns one loss
 per seed (``[S]``), each depending on its own seed's slice only. The optimiser keeps a separate
-curvature history, step length and convergence flag per seed, so running S seeds stacked gives the
+curvature history, line search and convergence flag per seed, so running S seeds stacked gives the
 same iterates as S separate runs (tested to 1e-10 in float64, ``tests/test_learners_training.py``).
 
-Algorithm (Nocedal & Wright, Alg. 7.4/7.5 with a backtracking Armijo line search), per seed:
+Algorithm (Nocedal & Wright, Alg. 7.4/7.5 with a weak-Wolfe line search), per seed:
 direction ``d = -H_k g`` by the two-loop recursion over the last ``history`` pairs
 ``(s, y)`` with ``H_0 = (s.y / y.y) I``; first step scaled to ``min(1, 1 / |g|_1)``; trial steps
-``t = 1`` then, per seed, a weak-Wolfe bracketing search (Armijo ``f(x + t d) <= f(x) + c1 t g.d``
+``t = 1`` then a weak-Wolfe bracketing search (Armijo ``f(x + t d) <= f(x) + c1 t g.d``
 and curvature ``g(x + t d).d >= c2 g.d``: double ``t`` while only the curvature condition fails,
-bisect once the Armijo condition has failed); a pair is stored only when
+bisect once the Armijo condition has failed; at most MAX_BACKTRACKS trials); a pair is stored only when
 ``s.y > 1e-10 |s| |y|`` (keeps ``H_k`` positive definite); a seed whose line search fails drops its
 history and takes a steepest-descent step next; a seed stops when ``|g|_inf <= tolerance_grad`` or
 after two consecutive failed searches (the loss has reached its round-off floor).
-In practice nearly every iteration accepts ``t = 1`` and costs one forward + backward pass.
+
+Cost: one :meth:`StackedLBFGS.step` is one evaluation of the closure (the loss and gradient of every
+seed at its own trial point). The seeds' line searches are not synchronised: a seed whose trial
+failed takes its next trial in the next evaluation while the others go on with their next
+iterations, so an evaluation is never spent on S - 1 seeds waiting for one seed's backtracking
+(stacked, nearly every iteration of every seed accepts ``t = 1`` and costs one evaluation; ~5 % of a
+seed's iterations need more). ``step(closure, limit)`` lets no seed start an iteration past ``limit``
+(the caller's budget, or a point where it records the model), so every seed can end on exactly the
+same iteration count. The two-loop recursion runs on the Gram matrix of the stored pairs (kept up to
+date as pairs are stored): two passes over the ``[S, 2 history, P]`` pairs per direction and one per
+stored pair, instead of 4 history passes of small vector operations.
 
 Used by :class:`learners.training.Trainer` as the optional full-batch refinement after the paper's
 Adam phase (``TrainConfig.refine_iters``): on the small character set it takes a DeLaN from a
@@ -30,15 +40,42 @@ import torch
 C1 = 1e-4  # Armijo sufficient-decrease constant
 C2 = 0.9  # weak-Wolfe curvature constant
 CURVATURE_EPS = 1e-10  # store (s, y) only when s.y > eps |s| |y|
-MAX_BACKTRACKS = 12
+MAX_BACKTRACKS = 12  # trials of one line search
 MAX_FAILED_SEARCHES = 2  # consecutive failed line searches (round-off floor reached): the seed stops
+
+_STATE_KEYS = (
+    "pairs",
+    "gram",
+    "rho",
+    "gamma",
+    "head",
+    "iterations",
+    "n_evals",
+    "loss",
+    "grad",
+    "done",
+    "fresh",
+    "fails",
+    "searching",
+    "d",
+    "gd",
+    "t",
+    "lo",
+    "hi",
+    "trials",
+    "f_ok",
+    "g_ok",
+    "t_ok",
+    "trace",
+)
 
 
 class StackedLBFGS:
     """Per-seed L-BFGS over stacked ``params`` (each ``[S, ...]``).
 
     ``closure()`` must zero the gradients, compute the per-seed losses ``[S]``, call
-    ``loss.sum().backward()`` and return the losses (detached or not).
+    ``loss.sum().backward()`` and return the losses (detached or not). ``iterations [S]``: each seed's
+    completed iterations; ``trace[s]``: seed s's loss after each of them; ``n_evals``: closure calls.
     """
 
     def __init__(self, params, history: int = 50, tolerance_grad: float = 1e-12):
@@ -50,20 +87,33 @@ class StackedLBFGS:
             raise ValueError("every parameter must have the seed axis first with the same size")
         self.m = int(history)
         self.tolerance_grad = float(tolerance_grad)
-        ref = self.params[0]
-        P = sum(p[0].numel() for p in self.params)
-        z = dict(dtype=torch.float64, device=ref.device)
-        self.s_hist = torch.zeros(self.S, self.m, P, **z)
-        self.y_hist = torch.zeros(self.S, self.m, P, **z)
-        self.rho = torch.zeros(self.S, self.m, **z)  # 0 marks an empty slot (a no-op in the recursion)
-        self.gamma = torch.ones(self.S, **z)
-        self.head = torch.zeros(self.S, dtype=torch.long)  # next slot to write, per seed
-        self.n_iter = 0
+        S, m, P = self.S, self.m, sum(p[0].numel() for p in self.params)
+        z = dict(dtype=torch.float64, device=self.params[0].device)
+        self.pairs = torch.zeros(S, 2 * m, P, **z)  # rows 0..m-1: s of each slot, m..2m-1: its y
+        self.gram = torch.zeros(S, 2 * m, 2 * m, **z)  # pairs @ pairs^T
+        self.rho = torch.zeros(S, m, **z)  # 0 marks an empty slot (a no-op in the recursion)
+        self.gamma = torch.ones(S, **z)
+        self.head = torch.zeros(S, dtype=torch.long)  # next slot to write, per seed
+        self.iterations = torch.zeros(S, dtype=torch.long)
+        self.n_evals = 0
         self.loss: torch.Tensor | None = None  # [S] float64 at the current point
         self.grad: torch.Tensor | None = None  # [S, P]
-        self.done = torch.zeros(self.S, dtype=torch.bool)
-        self.fresh = torch.ones(self.S, dtype=torch.bool)  # no curvature information yet
-        self.fails = torch.zeros(self.S, dtype=torch.long)  # consecutive failed line searches
+        self.done = torch.zeros(S, dtype=torch.bool)
+        self.fresh = torch.ones(S, dtype=torch.bool)  # no curvature information yet
+        self.fails = torch.zeros(S, dtype=torch.long)  # consecutive failed line searches
+        # the line search in progress, per seed: direction, slope g.d, trial step, bracket, trials so
+        # far, and the best Armijo point found (t_ok = 0: none yet)
+        self.searching = torch.zeros(S, dtype=torch.bool)
+        self.d = torch.zeros(S, P, **z)
+        self.gd, self.t, self.lo, self.hi = (torch.zeros(S, **z) for _ in range(4))
+        self.trials = torch.zeros(S, dtype=torch.long)
+        self.f_ok, self.g_ok, self.t_ok = torch.zeros(S, **z), torch.zeros(S, P, **z), torch.zeros(S, **z)
+        self.trace: list[list[float]] = [[] for _ in range(S)]
+
+    @property
+    def n_iter(self) -> int:
+        """The most iterations any seed has completed."""
+        return int(self.iterations.max())
 
     # ---- flat views -----------------------------------------------------------------------
     def _flat(self) -> torch.Tensor:
@@ -87,41 +137,95 @@ class StackedLBFGS:
     def _evaluate(self, closure: Callable[[], torch.Tensor], x: torch.Tensor):
         self._assign(x)
         loss = closure()
+        self.n_evals += 1
         return loss.detach().double().reshape(self.S), self._flat_grad()
 
-    # ---- two-loop recursion ---------------------------------------------------------------
+    # ---- two-loop recursion on the Gram matrix ----------------------------------------------
     def _direction(self, g: torch.Tensor) -> torch.Tensor:
-        q = g.clone()
-        order = [(self.head - 1 - j) % self.m for j in range(self.m)]  # newest first, per seed
-        ar = torch.arange(self.S)
-        alphas = []
-        for idx in order:
-            s, y, rho = self.s_hist[ar, idx], self.y_hist[ar, idx], self.rho[ar, idx]
-            a = rho * (s * q).sum(1)
-            q = q - a[:, None] * y
-            alphas.append(a)
-        r = self.gamma[:, None] * q
-        for idx, a in zip(reversed(order), reversed(alphas), strict=True):
-            s, y, rho = self.s_hist[ar, idx], self.y_hist[ar, idx], self.rho[ar, idx]
-            b = rho * (y * r).sum(1)
-            r = r + (a - b)[:, None] * s
+        """``-H_k g [S, P]``: the two-loop recursion (newest pair first), with every inner product of
+        a pair vector and the running vector expressed through ``gram`` and ``pairs @ g``."""
+        m, ar = self.m, torch.arange(self.S)[:, None]
+        age = (self.head[:, None] - 1 - torch.arange(m)[None]) % m  # [S, m] slot of the j-th newest
+        ys = torch.cat([age, age + m], dim=1)  # s rows then y rows, newest first
+        w = self.gram[ar, ys][ar, :, ys]  # [S, 2m, 2m] in age order
+        sy, yy, ys_ = w[:, :m, m:], w[:, m:, m:], w[:, m:, :m]  # s_j.y_k, y_j.y_k, y_j.s_k
+        pg = torch.bmm(g[:, None, :], self.pairs.transpose(1, 2))[:, 0]  # [S, 2m] (4x a bmm by a column)
+        sg, yg = pg[ar, age], pg[ar, age + m]
+        rho = self.rho[ar, age]
+        a = torch.zeros_like(sg)
+        for j in range(m):  # a_j = rho_j s_j.(g - sum_{k<j} a_k y_k)
+            a[:, j] = rho[:, j] * (sg[:, j] - (a[:, :j] * sy[:, j, :j]).sum(1))
+        gamma = self.gamma
+        yr0 = gamma[:, None] * (yg - torch.bmm(yy, a[:, :, None])[:, :, 0])  # y_j.r0, r0 = gamma q
+        b = torch.zeros_like(a)
+        for j in range(m - 1, -1, -1):  # b_j = rho_j y_j.(r0 + sum_{k>j} (a_k - b_k) s_k)
+            b[:, j] = rho[:, j] * (yr0[:, j] + ((a[:, j + 1 :] - b[:, j + 1 :]) * ys_[:, j, j + 1 :]).sum(1))
+        coef = torch.zeros(self.S, 2 * m, dtype=g.dtype)
+        coef.scatter_(1, age, a - b)
+        coef.scatter_(1, age + m, -gamma[:, None] * a)
+        r = gamma[:, None] * g + torch.bmm(coef[:, None, :], self.pairs)[:, 0]
         return -r
 
-    # ---- one iteration --------------------------------------------------------------------
-    def step(self, closure: Callable[[], torch.Tensor]) -> torch.Tensor:
-        """One L-BFGS iteration for every unfinished seed; returns the per-seed losses ``[S]``."""
+    def _store(self, store: torch.Tensor, s: torch.Tensor, y: torch.Tensor, sy: torch.Tensor) -> None:
+        """Write the pair ``(s, y)`` of the seeds in ``store`` to their next slot, with its Gram rows."""
+        ar = torch.arange(self.S)[store]
+        slot = self.head[store]
+        self.pairs[ar, slot] = s[store]
+        self.pairs[ar, slot + self.m] = y[store]
+        rows = torch.bmm(torch.stack([s, y], dim=1), self.pairs.transpose(1, 2))[store]  # [S', 2, 2m]
+        for k, idx in enumerate((slot, slot + self.m)):
+            self.gram[ar, :, idx] = rows[:, k]
+            self.gram[ar, idx, :] = rows[:, k]
+        self.rho[ar, slot] = 1.0 / sy[store]
+        self.gamma[store] = sy[store] / (y[store] * y[store]).sum(1)
+        self.head[store] = (slot + 1) % self.m
+        self.fresh[store] = False
+
+    # ---- one evaluation ---------------------------------------------------------------------
+    def step(self, closure: Callable[[], torch.Tensor], limit: int | None = None) -> torch.Tensor:
+        """One closure evaluation: every seed in a line search takes its next trial; a seed not in one
+        starts its next iteration unless it has converged or completed ``limit`` iterations (``None``:
+        no limit). Returns the per-seed losses at the current points ``[S]``."""
         x = self._flat()
         if self.loss is None:
             self.loss, self.grad = self._evaluate(closure, x)
         f, g = self.loss, self.grad
-        self.done |= g.abs().amax(1) <= self.tolerance_grad
-        active = ~self.done & torch.isfinite(f)
-        if not bool(active.any()):
+        idle = ~self.searching
+        self.done |= idle & (g.abs().amax(1) <= self.tolerance_grad)
+        start = idle & ~self.done & torch.isfinite(f)
+        if limit is not None:
+            start &= self.iterations < limit
+        if bool(start.any()):
+            self._start(start, f, g)
+        if not bool(self.searching.any()):
+            self._assign(x)
             return f.clone()
+        t = torch.where(self.searching, self.t, torch.zeros_like(self.t))
+        ft, gt = self._evaluate(closure, x + t[:, None] * self.d)
+        finished = self._advance(ft, gt, f)
+        if bool(finished.any()):
+            x = self._finish(finished, x, g)
+        self._assign(x)
+        return self.loss.clone()
+
+    def idle(self, limit: int | None = None) -> bool:
+        """Whether :meth:`step` with ``limit`` would evaluate nothing (every seed converged, stuck at a
+        non-finite loss, or at ``limit`` iterations with no line search in progress)."""
+        if self.loss is None:
+            return False
+        if bool(self.searching.any()):
+            return False
+        can = ~self.done & torch.isfinite(self.loss) & (self.grad.abs().amax(1) > self.tolerance_grad)
+        if limit is not None:
+            can &= self.iterations < limit
+        return not bool(can.any())
+
+    def _start(self, start: torch.Tensor, f: torch.Tensor, g: torch.Tensor) -> None:
+        """Begin an iteration for the seeds in ``start``: direction, slope and first trial step."""
         d = self._direction(g)
         gd = (g * d).sum(1)
         # not a descent direction (numerical trouble): restart that seed from steepest descent
-        bad = active & ~(gd < 0)
+        bad = start & ~(gd < 0)
         if bool(bad.any()):
             self._reset(bad)
             d = torch.where(bad[:, None], -g, d)
@@ -129,53 +233,59 @@ class StackedLBFGS:
         # a seed without curvature information takes a first step of length min(1, 1 / |g|_1)
         first_step = (1.0 / g.abs().sum(1).clamp_min(1e-300)).clamp(max=1.0)
         t = torch.where(self.fresh, first_step, torch.ones_like(f))
-        f_new, g_new, t = self._wolfe_search(closure, x, d, f, g, gd, t, active)
-        failed = active & (t == 0)
-        x_new = x + t[:, None] * d
-        self._assign(x_new)
+        col = start[:, None]
+        self.d = torch.where(col, d, self.d)
+        self.gd = torch.where(start, gd, self.gd)
+        self.t = torch.where(start, t, self.t)
+        self.lo = torch.where(start, torch.zeros_like(t), self.lo)
+        self.hi = torch.where(start, torch.full_like(t, float("inf")), self.hi)
+        self.trials = torch.where(start, torch.zeros_like(self.trials), self.trials)
+        self.f_ok = torch.where(start, f, self.f_ok)
+        self.g_ok = torch.where(col, g, self.g_ok)
+        self.t_ok = torch.where(start, torch.zeros_like(t), self.t_ok)
+        self.searching |= start
+
+    def _advance(self, ft: torch.Tensor, gt: torch.Tensor, f: torch.Tensor) -> torch.Tensor:
+        """One weak-Wolfe bracketing update (Lewis & Overton) of every search with its trial's
+        ``ft, gt``: ``t`` doubles while the curvature condition fails and bisects once the Armijo
+        condition has failed. Returns the seeds whose search ended (accepted, or out of trials)."""
+        on, t = self.searching, self.t
+        self.trials = self.trials + on.long()
+        armijo = on & torch.isfinite(ft) & (ft <= f + C1 * t * self.gd)
+        curv = (gt * self.d).sum(1) >= C2 * self.gd
+        # an Armijo point is a fallback even where the curvature condition is not met yet
+        self.f_ok = torch.where(armijo, ft, self.f_ok)
+        self.g_ok = torch.where(armijo[:, None], gt, self.g_ok)
+        self.t_ok = torch.where(armijo, t, self.t_ok)
+        finished = on & ((armijo & curv) | (self.trials >= MAX_BACKTRACKS))
+        go = on & ~finished
+        self.hi = torch.where(go & ~armijo, t, self.hi)
+        self.lo = torch.where(go & armijo, t, self.lo)
+        bracket = torch.where(torch.isfinite(self.hi), 0.5 * (self.lo + self.hi), 2.0 * self.lo)
+        self.t = torch.where(go, bracket, t)
+        return finished
+
+    def _finish(self, fin: torch.Tensor, x: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
+        """End the searches of the seeds in ``fin`` at their Armijo point (none found: the search
+        failed, the seed stays and drops its history); store the pairs; returns the new points."""
+        failed = fin & (self.t_ok == 0)
+        x_new = torch.where(fin[:, None], x + self.t_ok[:, None] * self.d, x)
         if bool(failed.any()):
             self._reset(failed)
-        self.fails = torch.where(failed, self.fails + 1, torch.zeros_like(self.fails))
+        self.fails = torch.where(fin, torch.where(failed, self.fails + 1, 0), self.fails)
         self.done |= self.fails >= MAX_FAILED_SEARCHES
-        s, y = x_new - x, g_new - g
+        s, y = x_new - x, self.g_ok - g
         sy = (s * y).sum(1)
-        store = active & ~failed & (sy > CURVATURE_EPS * s.norm(dim=1) * y.norm(dim=1))
-        ar = torch.arange(self.S)[store]
-        slot = self.head[store]
-        self.s_hist[ar, slot] = s[store]
-        self.y_hist[ar, slot] = y[store]
-        self.rho[ar, slot] = 1.0 / sy[store]
-        self.gamma[store] = sy[store] / (y[store] * y[store]).sum(1)
-        self.head[store] = (slot + 1) % self.m
-        self.fresh[store] = False
-        self.loss, self.grad = f_new, g_new
-        self.n_iter += 1
-        return f_new.clone()
-
-    def _wolfe_search(self, closure, x, d, f, g, gd, t, active):
-        """Per-seed weak-Wolfe bracketing search (Lewis & Overton): ``t`` doubles while the curvature
-        condition fails and bisects once the Armijo condition has failed; ``t = 0`` where none found."""
-        inf = torch.full_like(t, float("inf"))
-        lo, hi = torch.zeros_like(t), inf.clone()
-        pending = active.clone()
-        t = torch.where(active, t, torch.zeros_like(t))
-        f_new, g_new = f.clone(), g.clone()
-        t_ok = torch.zeros_like(t)
-        for _ in range(MAX_BACKTRACKS):
-            ft, gt = self._evaluate(closure, x + t[:, None] * d)
-            armijo = pending & torch.isfinite(ft) & (ft <= f + C1 * t * gd)
-            curv = (gt * d).sum(1) >= C2 * gd
-            # an Armijo point is a fallback even where the curvature condition is not met yet
-            f_new = torch.where(armijo, ft, f_new)
-            g_new = torch.where(armijo[:, None], gt, g_new)
-            t_ok = torch.where(armijo, t, t_ok)
-            pending &= ~(armijo & curv)
-            if not bool(pending.any()):
-                break
-            hi = torch.where(pending & ~armijo, t, hi)
-            lo = torch.where(pending & armijo, t, lo)
-            t = torch.where(pending, torch.where(torch.isfinite(hi), 0.5 * (lo + hi), 2.0 * lo), t)
-        return f_new, g_new, t_ok
+        store = fin & ~failed & (sy > CURVATURE_EPS * s.norm(dim=1) * y.norm(dim=1))
+        if bool(store.any()):
+            self._store(store, s, y, sy)
+        self.loss = torch.where(fin, self.f_ok, self.loss)
+        self.grad = torch.where(fin[:, None], self.g_ok, self.grad)
+        self.iterations = self.iterations + fin.long()
+        self.searching = self.searching & ~fin
+        for i in torch.nonzero(fin).flatten().tolist():
+            self.trace[i].append(float(self.loss[i]))
+        return x_new
 
     def _reset(self, mask: torch.Tensor) -> None:
         self.rho[mask] = 0.0
@@ -184,21 +294,16 @@ class StackedLBFGS:
 
     # ---- checkpoints ----------------------------------------------------------------------
     def state_dict(self) -> dict:
-        keys = (
-            "s_hist",
-            "y_hist",
-            "rho",
-            "gamma",
-            "head",
-            "n_iter",
-            "loss",
-            "grad",
-            "done",
-            "fresh",
-            "fails",
-        )
-        return {k: getattr(self, k) for k in keys}
+        return {k: getattr(self, k) for k in _STATE_KEYS}
 
     def load_state_dict(self, state: dict) -> None:
+        """Restore :meth:`state_dict`; also reads the state of the synchronised search this optimiser
+        replaced (``s_hist`` / ``y_hist`` / ``n_iter``: no search in progress, Gram recomputed)."""
+        state = dict(state)
+        if "s_hist" in state:
+            state["pairs"] = torch.cat([state.pop("s_hist"), state.pop("y_hist")], dim=1)
+            state["gram"] = torch.bmm(state["pairs"], state["pairs"].transpose(1, 2))
+            state["iterations"] = torch.full((self.S,), int(state.pop("n_iter")), dtype=torch.long)
         for k, v in state.items():
             setattr(self, k, v.clone() if isinstance(v, torch.Tensor) else v)
+        self.trace = [list(t) for t in self.trace]

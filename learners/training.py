@@ -582,32 +582,52 @@ class Trainer:
         return closure
 
     def _refine(self) -> None:
-        """``refine_iters`` stacked L-BFGS iterations on the full training set (per seed)."""
+        """``refine_iters`` stacked L-BFGS iterations per seed on the refinement samples. Every seed
+        stops at each budget point of the monitor (and at ``refine_iters``) until all have reached it,
+        so the budget curve and the final model hold every seed at the same iteration count."""
         cfg = self.cfg
         opt = self.lbfgs or self._make_lbfgs()
+        if not any(opt.trace) and self.history.get("refine_loss"):  # a checkpoint of the old optimiser
+            opt.trace = [list(col) for col in zip(*self.history["refine_loss"], strict=True)]
         closure = self._full_batch_closure()
-        hist = self.history.setdefault("refine_loss", [])
+        points = budget_points(cfg.refine_iters, self.monitor_points) if self.monitor_points else []
         bar = self._bar(opt.n_iter, cfg.refine_iters, " L-BFGS")
-        for it in bar:
-            loss = opt.step(closure)
-            bad = ~torch.isfinite(loss)
-            if bool(bad.any()):
-                seeds = [cfg.seeds[i] for i in torch.nonzero(bad).flatten().tolist()]
-                raise NonFiniteLossError(
-                    f"non-finite {cfg.loss} loss in L-BFGS refinement iteration {it + 1} for seed(s) "
-                    f"{seeds} of {cfg.model}; the last good checkpoint is kept",
-                    epoch=self.epoch,
-                    seeds=seeds,
-                )
-            hist.append(loss.tolist())
-            self._record("lbfgs", opt.n_iter, cfg.refine_iters, final=bool(opt.done.all()))
-            bar.set_postfix({"loss": f"{loss.mean().item():.3e}"})
-            if cfg.checkpoint_every and (it + 1) % cfg.checkpoint_every == 0:
-                self.save()
-            if bool(opt.done.all()):
+        steps = 0
+        for limit in sorted({p for p in points if p > opt.n_iter} | {cfg.refine_iters}):
+            while not opt.idle(limit):
+                loss = opt.step(closure, limit)
+                steps += 1
+                self._check_refine_loss(loss)
+                bar.update(int(opt.iterations.min()) - bar.n)
+                bar.set_postfix({"loss": f"{loss.mean().item():.3e}"})
+                if cfg.checkpoint_every and steps % cfg.checkpoint_every == 0:
+                    self.save()
+            self.history["refine_loss"] = _trace_rows(opt.trace)
+            self._record("lbfgs", opt.n_iter, cfg.refine_iters, final=opt.idle())
+            if opt.idle():
                 break
         bar.close()
         self.history["refine_iters_done"] = opt.n_iter
+        self.history["refine_evaluations"] = opt.n_evals
+
+    def _check_refine_loss(self, loss: torch.Tensor) -> None:
+        bad = ~torch.isfinite(loss)
+        if bool(bad.any()):
+            seeds = [self.cfg.seeds[i] for i in torch.nonzero(bad).flatten().tolist()]
+            raise NonFiniteLossError(
+                f"non-finite {self.cfg.loss} loss in the L-BFGS refinement (iteration "
+                f"{int(self.lbfgs.iterations.min()) + 1}) for seed(s) {seeds} of {self.cfg.model}; "
+                "the last good checkpoint is kept",
+                epoch=self.epoch,
+                seeds=seeds,
+            )
+
+
+def _trace_rows(trace: list[list[float]]) -> list[list[float]]:
+    """Per-iteration rows of per-seed losses from each seed's trace; a seed that stopped early
+    (converged) repeats its last loss."""
+    k = max((len(t) for t in trace), default=0)
+    return [[t[min(i, len(t) - 1)] if t else float("nan") for t in trace] for i in range(k)]
 
 
 def load_trained(path: str | Path, expected_dataset_hash: str | None = None) -> tuple[StackedModel, dict]:
