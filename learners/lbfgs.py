@@ -115,6 +115,14 @@ class StackedLBFGS:
         """The most iterations any seed has completed."""
         return int(self.iterations.max())
 
+    def progress(self) -> int:
+        """The fewest iterations completed by a seed still training (converged or stopped seeds left
+        out; :attr:`n_iter` when none is training)."""
+        training = ~self.done
+        if self.loss is not None:
+            training &= torch.isfinite(self.loss)
+        return int(self.iterations[training].min()) if bool(training.any()) else self.n_iter
+
     # ---- flat views -----------------------------------------------------------------------
     def _flat(self) -> torch.Tensor:
         return torch.cat([p.detach().reshape(self.S, -1).double() for p in self.params], dim=1)

@@ -598,7 +598,7 @@ class Trainer:
                 loss = opt.step(closure, limit)
                 steps += 1
                 self._check_refine_loss(loss)
-                bar.update(int(opt.iterations.min()) - bar.n)
+                bar.update(opt.progress() - bar.n)
                 bar.set_postfix({"loss": f"{loss.mean().item():.3e}"})
                 if cfg.checkpoint_every and steps % cfg.checkpoint_every == 0:
                     self.save()

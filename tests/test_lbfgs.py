@@ -135,3 +135,17 @@ def test_a_seed_with_a_non_finite_loss_leaves_the_others_training():
         loss = opt.step(closure)
     assert torch.isnan(loss[1]) and bool(torch.isfinite(loss[[0, 2, 3]]).all())
     assert opt.iterations[1].item() == 0 and bool((opt.iterations[[0, 2, 3]] > 0).all())
+
+
+def test_progress_counts_the_seeds_still_training():
+    A, b = _problem()
+    x = torch.zeros(S, P, dtype=torch.float64, requires_grad=True)
+    opt = StackedLBFGS([x], history=HISTORY)
+    closure = _closure(x, A, b)
+    while not opt.idle(5):
+        opt.step(closure, 5)
+    opt.done[0] = True  # as if seed 0 had converged
+    opt.iterations[0] = 2
+    assert opt.progress() == 5
+    opt.done[:] = True
+    assert opt.progress() == opt.n_iter == 5
