@@ -198,11 +198,8 @@ class StackedLBFGS:
         if self.loss is None:
             self.loss, self.grad = self._evaluate(closure, x)
         f, g = self.loss, self.grad
-        idle = ~self.searching
-        self.done |= idle & (g.abs().amax(1) <= self.tolerance_grad)
-        start = idle & ~self.done & torch.isfinite(f)
-        if limit is not None:
-            start &= self.iterations < limit
+        self.done |= ~self.searching & (g.abs().amax(1) <= self.tolerance_grad)
+        start = self._startable(limit)
         if bool(start.any()):
             self._start(start, f, g)
         if not bool(self.searching.any()):
@@ -219,14 +216,16 @@ class StackedLBFGS:
     def idle(self, limit: int | None = None) -> bool:
         """Whether :meth:`step` with ``limit`` would evaluate nothing (every seed converged, stuck at a
         non-finite loss, or at ``limit`` iterations with no line search in progress)."""
-        if self.loss is None:
+        if self.loss is None or bool(self.searching.any()):
             return False
-        if bool(self.searching.any()):
-            return False
-        can = ~self.done & torch.isfinite(self.loss) & (self.grad.abs().amax(1) > self.tolerance_grad)
-        if limit is not None:
-            can &= self.iterations < limit
-        return not bool(can.any())
+        return not bool(self._startable(limit).any())
+
+    def _startable(self, limit: int | None) -> torch.Tensor:
+        """``[S]``: the seeds that may begin an iteration now (no search in progress, not stopped, a
+        finite loss, a gradient above tolerance, fewer than ``limit`` iterations)."""
+        ok = ~self.searching & ~self.done & torch.isfinite(self.loss)
+        ok &= self.grad.abs().amax(1) > self.tolerance_grad
+        return ok if limit is None else ok & (self.iterations < limit)
 
     def _start(self, start: torch.Tensor, f: torch.Tensor, g: torch.Tensor) -> None:
         """Begin an iteration for the seeds in ``start``: direction, slope and first trial step."""
