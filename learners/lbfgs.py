@@ -154,9 +154,9 @@ class StackedLBFGS:
         a pair vector and the running vector expressed through ``gram`` and ``pairs @ g``."""
         m, ar = self.m, torch.arange(self.S)[:, None]
         age = (self.head[:, None] - 1 - torch.arange(m)[None]) % m  # [S, m] slot of the j-th newest
-        ys = torch.cat([age, age + m], dim=1)  # s rows then y rows, newest first
-        w = self.gram[ar, ys][ar, :, ys]  # [S, 2m, 2m] in age order
-        sy, yy, ys_ = w[:, :m, m:], w[:, m:, m:], w[:, m:, :m]  # s_j.y_k, y_j.y_k, y_j.s_k
+        rows = torch.cat([age, age + m], dim=1)  # s rows then y rows, newest first
+        w = self.gram[ar, rows][ar, :, rows]  # [S, 2m, 2m] in age order
+        sy, yy, ys = w[:, :m, m:], w[:, m:, m:], w[:, m:, :m]  # s_j.y_k, y_j.y_k, y_j.s_k
         pg = torch.bmm(g[:, None, :], self.pairs.transpose(1, 2))[:, 0]  # [S, 2m] (4x a bmm by a column)
         sg, yg = pg[ar, age], pg[ar, age + m]
         rho = self.rho[ar, age]
@@ -167,8 +167,8 @@ class StackedLBFGS:
         yr0 = gamma[:, None] * (yg - torch.bmm(yy, a[:, :, None])[:, :, 0])  # y_j.r0, r0 = gamma q
         b = torch.zeros_like(a)
         for j in range(m - 1, -1, -1):  # b_j = rho_j y_j.(r0 + sum_{k>j} (a_k - b_k) s_k)
-            b[:, j] = rho[:, j] * (yr0[:, j] + ((a[:, j + 1 :] - b[:, j + 1 :]) * ys_[:, j, j + 1 :]).sum(1))
-        coef = torch.zeros(self.S, 2 * m, dtype=g.dtype)
+            b[:, j] = rho[:, j] * (yr0[:, j] + ((a[:, j + 1 :] - b[:, j + 1 :]) * ys[:, j, j + 1 :]).sum(1))
+        coef = torch.zeros(self.S, 2 * m, dtype=g.dtype, device=g.device)
         coef.scatter_(1, age, a - b)
         coef.scatter_(1, age + m, -gamma[:, None] * a)
         r = gamma[:, None] * g + torch.bmm(coef[:, None, :], self.pairs)[:, 0]
