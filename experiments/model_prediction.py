@@ -110,9 +110,8 @@ def full_preset(seeds: int = 10) -> Preset:
     held-out set, so the subset loses nothing measurable). The structured DeLaN needs ~6000 iterations
     there (held-out tau nMSE 3e-6 after 1500, 1e-6 after 3000, 1e-7 after 6000; one seed). The
     black-box Lagrangian trains on the structured models' budgets: its Euler-Lagrange residual is
-    one Hessian-vector product, cheaper per iteration than the structured DeLaN. At the 10 seeds, both
-    data sets, ``--workers 2``: 3905 s wall on an AMD EPYC Zen 5 (2 cores), every L-BFGS curve still
-    falling at its end (README, "The paper's model-prediction table").
+    one Hessian-vector product, cheaper per iteration than the structured DeLaN. Its measured wall time
+    and budget curves at 10 seeds: README, "The paper's model-prediction table".
     """
     return Preset(
         "full",
