@@ -109,9 +109,10 @@ def full_preset(seeds: int = 10) -> Preset:
     on 2 cores; on 5k samples the structured models reach the training set's own accuracy on the
     held-out set, so the subset loses nothing measurable). The structured DeLaN needs ~6000 iterations
     there (held-out tau nMSE 3e-6 after 1500, 1e-6 after 3000, 1e-7 after 6000; one seed). The
-    black-box Lagrangian trains on the structured models' budgets: its Euler-Lagrange residual is
-    one Hessian-vector product, cheaper per iteration than the structured DeLaN. Its measured wall time
-    and budget curves at 10 seeds: README, "The paper's model-prediction table".
+    black-box Lagrangian's budgets follow its curves at 10 seeds (README, "The paper's model-prediction
+    table"): on the character set it still fell 3.7x over its last doubling to 3000 iterations (3.3e-7,
+    3.3x the paper's), so it gets 4000; on the uniform set it fell only 1.5x from 2721 to 6000 iterations
+    (4.3e-5 to 3.0e-5, both well below the paper's 2.1e-4), so it stops at 3000.
     """
     return Preset(
         "full",
@@ -121,8 +122,10 @@ def full_preset(seeds: int = 10) -> Preset:
             "uniform": _per_model(4, hnn_blackbox=10, ffnn=40),
         },
         refine={
-            "character": _per_model(3000, hnn_structured=6000, hnn_blackbox=1500, ffnn=2000),
-            "uniform": _per_model(6000, hnn_blackbox=1500, ffnn=2000),
+            "character": _per_model(
+                3000, delan_blackbox=4000, hnn_structured=6000, hnn_blackbox=1500, ffnn=2000
+            ),
+            "uniform": _per_model(6000, delan_blackbox=3000, hnn_blackbox=1500, ffnn=2000),
         },
         refine_samples={"uniform": 5000},
         lr=3e-3,
@@ -328,8 +331,39 @@ def _job_costs(preset: Preset, jobs: list[tuple[str, str]], sizes: dict) -> dict
     return steps
 
 
-def _train_job(preset: Preset, ds: str, name: str, ckpt: str) -> float:
-    """Worker process: train one model to its checkpoint; returns the training wall time (s)."""
+def _fit_and_evaluate(
+    preset: Preset, ds: str, name: str, d: dict, truth, troll: dict, ckpt: Path, resume: bool, progress: bool
+) -> tuple[dict, dict, dict]:
+    """Train model ``name`` on data set ``d`` to checkpoint ``ckpt`` (resuming it when ``resume`` and it
+    exists), then evaluate it: (per-seed metrics, raw predictions for the figures, timings)."""
+    t0 = time.time()
+    cfg = train_config(preset, ds, name, progress)
+    trainer = Trainer(cfg, d["train"], checkpoint_path=ckpt, **_monitor(preset, d))
+    resumed = resume and ckpt.is_file()
+    if resumed:
+        trainer.resume()  # continues (or skips) training; refuses another data set or config
+    hist = trainer.run()
+    t_eval0 = time.time()
+    res, pr = evaluate_model(trainer.model, truth, d, troll)
+    timing = {
+        "train_s": t_eval0 - t0,
+        "eval_s": time.time() - t_eval0,
+        "epochs": hist["epochs_done"],
+        "refine_iters": hist.get("refine_iters_done", 0),
+        "resumed_from_checkpoint": bool(resumed),
+        "trained_in_worker": False,
+        "final_train_loss": float(np.mean(hist["train_loss"][-1])) if hist["train_loss"] else None,
+        "budget_curve": hist.get("budget_curve"),
+    }
+    return res, pr, timing
+
+
+def _checkpoint(out: Path, ds: str, name: str) -> Path:
+    return out / "checkpoints" / f"{ds}_{name}.ckpt"
+
+
+def _job(preset: Preset, ds: str, name: str, ckpt: str, resume: bool) -> tuple[dict, dict, dict]:
+    """Worker process: :func:`_fit_and_evaluate` of one model, on its own data and ground truth."""
     import torch
 
     import sim
@@ -337,43 +371,47 @@ def _train_job(preset: Preset, ds: str, name: str, ckpt: str) -> float:
 
     configure_process()  # a spawned process: its own Warp configuration
     torch.set_num_threads(1)
-    t0 = time.time()
     system = sim.load_system("pendulum2", damping=False)
-    data = load_data(system, preset)[ds]
-    cfg = train_config(preset, ds, name, progress=False)
-    trainer = Trainer(cfg, data["train"], checkpoint_path=ckpt, **_monitor(preset, data))
-    if Path(ckpt).is_file():
-        trainer.resume()
-    trainer.run()
-    return time.time() - t0
+    d = load_data(system, preset)[ds]
+    truth = system.analytic()
+    res, pr, timing = _fit_and_evaluate(
+        preset, ds, name, d, truth, truth_rollout(truth, d), Path(ckpt), resume, False
+    )
+    return res, pr, {**timing, "trained_in_worker": True}
 
 
-def _train_parallel(
-    preset: Preset, jobs: list[tuple[str, str]], sizes: dict, out: Path, workers: int, log, steps: Steps
+def _run_parallel(
+    preset: Preset,
+    jobs: list[tuple[str, str]],
+    sizes: dict,
+    out: Path,
+    workers: int,
+    resume: bool,
+    log,
+    steps: Steps,
 ) -> dict:
-    """Train ``jobs`` [(dataset, model)] in ``workers`` processes, longest first (``sizes``: training
-    samples per data set), each to its checkpoint (the evaluation then resumes from them); returns
-    {(dataset, model): train wall time}."""
+    """Train and evaluate ``jobs`` [(dataset, model)] in ``workers`` processes, longest first
+    (``sizes``: training samples per data set), each to its checkpoint; returns {(dataset, model):
+    :func:`_fit_and_evaluate`'s result}, collected as the jobs finish."""
     import multiprocessing as mp
-    from concurrent.futures import ProcessPoolExecutor
+    from concurrent.futures import ProcessPoolExecutor, as_completed
 
     order = sorted(jobs, key=lambda j: _estimated_cost(preset, *j, sizes[j[0]]), reverse=True)
-    times: dict = {}
+    results: dict = {}
     ctx = mp.get_context("spawn")
     with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
         futs = {
-            pool.submit(_train_job, preset, ds, name, str(out / "checkpoints" / f"{ds}_{name}.ckpt")): (
-                ds,
-                name,
-            )
+            pool.submit(_job, preset, ds, name, str(_checkpoint(out, ds, name)), resume): (ds, name)
             for ds, name in order
         }
-        for fut in futs:
+        for fut in as_completed(futs):
             ds, name = futs[fut]
-            times[(ds, name)] = fut.result()  # re-raises a worker's error (its name, epoch, seed)
-            log(f"[{ds}] {name}: trained in {times[(ds, name)]:.0f} s (worker)")
+            results[(ds, name)] = fut.result()  # re-raises a worker's error (its name, epoch, seed)
+            timing = results[(ds, name)][2]
+            log(f"[{ds}] {name}: trained in {timing['train_s']:.0f} s, evaluated in {timing['eval_s']:.0f} s")
             steps.finish(f"train {ds}/{name}")
-    return times
+            steps.finish(f"evaluate {ds}/{name}")
+    return results
 
 
 def run(
@@ -391,9 +429,10 @@ def run(
 ) -> dict:
     """Run the experiment; returns the metrics dict (also written to ``out_dir/metrics.json``).
 
-    ``workers`` > 1 trains the models in that many processes first (longest first; Warp's CPU
-    launches use one core each), then evaluates them here from their checkpoints. ``report``
-    receives the progress (:mod:`experiments.progress`), in units of estimated training cost."""
+    ``workers`` > 1 trains and evaluates the models in that many processes (longest first; Warp's CPU
+    launches use one core each; each model evaluated by the worker that trained it, so evaluation
+    overlaps the other models' training). ``report`` receives the progress
+    (:mod:`experiments.progress`), in units of estimated training cost."""
     import sim
 
     out = Path(out_dir)
@@ -408,51 +447,28 @@ def run(
     metrics: dict = {}
     raw: dict = {}
     timings: dict = {}
-    worker_times: dict = {}
     jobs = [(ds, name) for ds in datasets for name in models]
     sizes = {ds: len(data[ds]["train"]["q"]) for ds in datasets}
     steps = Steps(report, _job_costs(preset, jobs, sizes))
-    if workers > 1:
-        worker_times = _train_parallel(preset, jobs, sizes, out, workers, log, steps)
-        resume = True
+    done = _run_parallel(preset, jobs, sizes, out, workers, resume, log, steps) if workers > 1 else {}
     for ds in datasets:
         d = data[ds]
         troll = truth_rollout(truth, d)
         metrics[ds], raw[ds], timings[ds] = {}, {"truth": troll}, {}
         for name in models:
-            t0 = time.time()
-            if (ds, name) not in worker_times:
+            if (ds, name) not in done:
                 steps.start(f"train {ds}/{name}")
-            cfg = train_config(preset, ds, name, progress)
-            ckpt = out / "checkpoints" / f"{ds}_{name}.ckpt"
-            trainer = Trainer(cfg, d["train"], checkpoint_path=ckpt, **_monitor(preset, d))
-            resumed = resume and ckpt.is_file()
-            if resumed:
-                trainer.resume()  # continues (or skips) training; refuses another data set or config
-            hist = trainer.run()
-            if (ds, name) not in worker_times:
+                ckpt = _checkpoint(out, ds, name)
+                fitted = _fit_and_evaluate(preset, ds, name, d, truth, troll, ckpt, resume, progress)
+                done[(ds, name)] = fitted
                 steps.finish(f"train {ds}/{name}")
-            steps.start(f"evaluate {ds}/{name}")
-            t_eval0 = time.time()
-            t_train = worker_times.get((ds, name), t_eval0 - t0)
-            res, pr = evaluate_model(trainer.model, truth, d, troll)
-            metrics[ds][name] = {k: summarize(v) for k, v in res.items()}
-            raw[ds][name] = pr
-            timings[ds][name] = {
-                "train_s": t_train,
-                "eval_s": time.time() - t_eval0,
-                "epochs": hist["epochs_done"],
-                "refine_iters": hist.get("refine_iters_done", 0),
-                "resumed_from_checkpoint": bool(resumed) and (ds, name) not in worker_times,
-                "trained_in_worker": (ds, name) in worker_times,
-                "final_train_loss": float(np.mean(hist["train_loss"][-1])) if hist["train_loss"] else None,
-                "budget_curve": hist.get("budget_curve"),
-            }
-            steps.finish(f"evaluate {ds}/{name}")
-            m = metrics[ds][name]
+                steps.finish(f"evaluate {ds}/{name}")
+            res, raw[ds][name], timings[ds][name] = done[(ds, name)]
+            metrics[ds][name] = m = {k: summarize(v) for k, v in res.items()}
+            t = timings[ds][name]
             log(
                 f"[{ds}] {name}: tau nMSE {m['tau_nmse']['mean']:.2e}, VPT {m['vpt_s']['mean']:.2f} s "
-                f"(train {t_train:.0f} s, eval {timings[ds][name]['eval_s']:.0f} s)"
+                f"(train {t['train_s']:.0f} s, eval {t['eval_s']:.0f} s)"
             )
     wall = time.time() - t_start
     write_text_atomic(out / "metrics.json", json.dumps(metrics, indent=1))

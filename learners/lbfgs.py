@@ -23,8 +23,10 @@ iterations, so an evaluation is never spent on S - 1 seeds waiting for one seed'
 seed's iterations need more). ``step(closure, limit)`` lets no seed start an iteration past ``limit``
 (the caller's budget, or a point where it records the model), so every seed can end on exactly the
 same iteration count. The two-loop recursion runs on the Gram matrix of the stored pairs (kept up to
-date as pairs are stored): two passes over the ``[S, 2 history, P]`` pairs per direction and one per
-stored pair, instead of 4 history passes of small vector operations.
+date as pairs are stored), its two loops as two unit-triangular solves: per iteration, one pass over
+the ``[S, 2 history, P]`` pairs for the direction and one that stores the new pair's Gram rows and
+leaves ``pairs @ g`` of the new gradient for the next direction, instead of 4 history passes of small
+vector operations.
 
 Used by :class:`learners.training.Trainer` as the optional full-batch refinement after the paper's
 Adam phase (``TrainConfig.refine_iters``): on the small character set it takes a DeLaN from a
@@ -66,6 +68,8 @@ _STATE_KEYS = (
     "f_ok",
     "g_ok",
     "t_ok",
+    "pg",
+    "pg_valid",
     "trace",
 )
 
@@ -108,6 +112,9 @@ class StackedLBFGS:
         self.gd, self.t, self.lo, self.hi = (torch.zeros(S, **z) for _ in range(4))
         self.trials = torch.zeros(S, dtype=torch.long)
         self.f_ok, self.g_ok, self.t_ok = torch.zeros(S, **z), torch.zeros(S, P, **z), torch.zeros(S, **z)
+        # pairs @ grad [S, 2m] for the current gradient, left by the pass that stored the last pairs
+        # (the next direction's first pass), where pg_valid
+        self.pg, self.pg_valid = torch.zeros(S, 2 * m, **z), torch.zeros(S, dtype=torch.bool)
         self.trace: list[list[float]] = [[] for _ in range(S)]
 
     @property
@@ -157,30 +164,46 @@ class StackedLBFGS:
         rows = torch.cat([age, age + m], dim=1)  # s rows then y rows, newest first
         w = self.gram[ar, rows][ar, :, rows]  # [S, 2m, 2m] in age order
         sy, yy, ys = w[:, :m, m:], w[:, m:, m:], w[:, m:, :m]  # s_j.y_k, y_j.y_k, y_j.s_k
-        pg = torch.bmm(g[:, None, :], self.pairs.transpose(1, 2))[:, 0]  # [S, 2m] (4x a bmm by a column)
+        pg = self._pairs_dot_grad(g)  # [S, 2m]
         sg, yg = pg[ar, age], pg[ar, age + m]
-        rho = self.rho[ar, age]
-        a = torch.zeros_like(sg)
-        for j in range(m):  # a_j = rho_j s_j.(g - sum_{k<j} a_k y_k)
-            a[:, j] = rho[:, j] * (sg[:, j] - (a[:, :j] * sy[:, j, :j]).sum(1))
-        gamma = self.gamma
-        yr0 = gamma[:, None] * (yg - torch.bmm(yy, a[:, :, None])[:, :, 0])  # y_j.r0, r0 = gamma q
-        b = torch.zeros_like(a)
-        for j in range(m - 1, -1, -1):  # b_j = rho_j y_j.(r0 + sum_{k>j} (a_k - b_k) s_k)
-            b[:, j] = rho[:, j] * (yr0[:, j] + ((a[:, j + 1 :] - b[:, j + 1 :]) * ys[:, j, j + 1 :]).sum(1))
+        rho, gamma = self.rho[ar, age], self.gamma
+        # a_j = rho_j s_j.(g - sum_{k<j} a_k y_k) and b_j = rho_j y_j.(r0 + sum_{k>j} (a_k - b_k) s_k):
+        # two unit-triangular systems (rho = 0 on an empty slot gives a_j = b_j = 0)
+        eye = torch.eye(m, dtype=g.dtype, device=g.device)
+        lower = eye + rho[:, :, None] * torch.tril(sy, diagonal=-1)
+        a = torch.linalg.solve_triangular(lower, (rho * sg)[:, :, None], upper=False, unitriangular=True)
+        yr0 = gamma[:, None, None] * (yg[:, :, None] - torch.bmm(yy, a))  # y_j.r0, r0 = gamma q
+        upper_ys = torch.triu(ys, diagonal=1)
+        upper = eye + rho[:, :, None] * upper_ys
+        rhs = rho[:, :, None] * (yr0 + torch.bmm(upper_ys, a))
+        b = torch.linalg.solve_triangular(upper, rhs, upper=True, unitriangular=True)
+        a, b = a[:, :, 0], b[:, :, 0]
         coef = torch.zeros(self.S, 2 * m, dtype=g.dtype, device=g.device)
         coef.scatter_(1, age, a - b)
         coef.scatter_(1, age + m, -gamma[:, None] * a)
         r = gamma[:, None] * g + torch.bmm(coef[:, None, :], self.pairs)[:, 0]
         return -r
 
+    def _pairs_dot_grad(self, g: torch.Tensor) -> torch.Tensor:
+        """``pairs @ g [S, 2m]``: the cached pass where ``g`` is the current gradient, else one pass."""
+        if g is self.grad and bool(self.pg_valid.all()):
+            return self.pg
+        pg = torch.bmm(g[:, None, :], self.pairs.transpose(1, 2))[:, 0]
+        if g is self.grad:
+            self.pg, self.pg_valid = pg, torch.ones_like(self.pg_valid)
+        return pg
+
     def _store(self, store: torch.Tensor, s: torch.Tensor, y: torch.Tensor, sy: torch.Tensor) -> None:
-        """Write the pair ``(s, y)`` of the seeds in ``store`` to their next slot, with its Gram rows."""
+        """Write the pair ``(s, y)`` of the seeds in ``store`` to their next slot, with its Gram rows;
+        the same pass over the pairs leaves ``pairs @ grad`` (the gradient already updated) for the
+        next direction."""
         ar = torch.arange(self.S)[store]
         slot = self.head[store]
         self.pairs[ar, slot] = s[store]
         self.pairs[ar, slot + self.m] = y[store]
-        rows = torch.bmm(torch.stack([s, y], dim=1), self.pairs.transpose(1, 2))[store]  # [S', 2, 2m]
+        every = torch.einsum("srp,skp->srk", torch.stack([s, y, self.grad], dim=1), self.pairs)  # [S, 3, 2m]
+        self.pg, self.pg_valid = every[:, 2].contiguous(), torch.ones_like(self.pg_valid)
+        rows = every[store, :2]  # [S', 2, 2m]
         for k, idx in enumerate((slot, slot + self.m)):
             self.gram[ar, :, idx] = rows[:, k]
             self.gram[ar, idx, :] = rows[:, k]
@@ -197,6 +220,7 @@ class StackedLBFGS:
         x = self._flat()
         if self.loss is None:
             self.loss, self.grad = self._evaluate(closure, x)
+            self.pg_valid = torch.zeros_like(self.pg_valid)
         f, g = self.loss, self.grad
         self.done |= ~self.searching & (g.abs().amax(1) <= self.tolerance_grad)
         start = self._startable(limit)
@@ -284,10 +308,12 @@ class StackedLBFGS:
         s, y = x_new - x, self.g_ok - g
         sy = (s * y).sum(1)
         store = fin & ~failed & (sy > CURVATURE_EPS * s.norm(dim=1) * y.norm(dim=1))
-        if bool(store.any()):
-            self._store(store, s, y, sy)
         self.loss = torch.where(fin, self.f_ok, self.loss)
         self.grad = torch.where(fin[:, None], self.g_ok, self.grad)
+        if bool(store.any()):
+            self._store(store, s, y, sy)
+        else:  # a new gradient and no pass over the pairs
+            self.pg_valid = self.pg_valid & ~fin
         self.iterations = self.iterations + fin.long()
         self.searching = self.searching & ~fin
         for i in torch.nonzero(fin).flatten().tolist():

@@ -431,7 +431,10 @@ class Trainer:
     def _loss(
         self, data: dict[str, torch.Tensor], idx: torch.Tensor, stats: dict | None = None
     ) -> torch.Tensor:
-        b = self._batch(data, idx)
+        return self._batch_loss(self._batch(data, idx), stats)
+
+    def _batch_loss(self, b: dict[str, torch.Tensor], stats: dict | None = None) -> torch.Tensor:
+        """Per-seed loss ``[S]`` on the gathered batch ``b`` (each tensor ``[S, B, ...]``)."""
         reg = getattr(self.model, "regularizer", None)  # the black-box actuator's |G - I|^2 penalty
         if self.cfg.loss != "multistep":
             loss = compute_loss(self.cfg.loss, self.model, b, self.weights, stats)
@@ -563,18 +566,20 @@ class Trainer:
         return perm[:k].sort().values
 
     def _full_batch_closure(self):
-        """Per-seed loss on the refinement samples, gradients accumulated chunk by chunk."""
+        """Per-seed loss on the refinement samples, gradients accumulated chunk by chunk (the chunks
+        gathered once: every evaluation reads the same samples)."""
         S = self.model.S
         sel = self.refine_indices()
         N = sel.shape[0]
         chunk = min(self.cfg.refine_chunk, N)
+        chunks = [sel[a : min(a + chunk, N)].expand(S, -1) for a in range(0, N, chunk)]
+        batches = [(self._batch(self.train_t, idx), idx.shape[1] / N) for idx in chunks]
 
         def closure() -> torch.Tensor:
             self.model.zero_grad(set_to_none=True)
             total = torch.zeros(S, dtype=torch.float64)
-            for a in range(0, N, chunk):
-                idx = sel[a : min(a + chunk, N)].expand(S, -1)
-                loss = self._loss(self.train_t, idx) * (idx.shape[1] / N)
+            for b, share in batches:
+                loss = self._batch_loss(b) * share
                 loss.sum().backward()
                 total += loss.detach().double()
             return total

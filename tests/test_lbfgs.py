@@ -82,6 +82,19 @@ def test_gram_matrix_stays_the_pairs_inner_products():
     assert ((opt.gram - want).abs().max() / want.abs().max()).item() < DIRECTION_TOL
 
 
+@pytest.mark.parametrize("iters", [HISTORY - 1, 2 * HISTORY + 3])
+def test_cached_pairs_dot_grad_is_the_current_gradients(iters: int):
+    """The pass that stores a pair also leaves pairs @ grad for the next direction: where it is marked
+    valid it equals a fresh pass at the gradient the optimiser now holds."""
+    A, b = _problem()
+    _, opt = _run(A, b, iters)
+    assert bool(opt.pg_valid.any())
+    want = torch.bmm(opt.grad[:, None, :], opt.pairs.transpose(1, 2))[:, 0]
+    valid = opt.pg_valid
+    err = (opt.pg[valid] - want[valid]).abs().max() / want[valid].abs().max()
+    assert err.item() < DIRECTION_TOL
+
+
 def test_each_seed_of_a_stack_runs_as_if_alone():
     """Same iterates, and the stack costs the evaluations of its slowest seed, not their sum of waits."""
     A, b = _problem()

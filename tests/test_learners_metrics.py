@@ -110,7 +110,7 @@ def test_energy_tracking_is_zero_for_the_true_model_and_sees_a_wrong_mass():
 
 @pytest.mark.slow
 def test_model_prediction_parallel_workers_equal_one_process(tmp_path):
-    """Training in worker processes (then evaluating from their checkpoints) gives the one-process run."""
+    """Training and evaluating in worker processes gives the one-process run."""
     from experiments.model_prediction import quick_preset, run
 
     preset = quick_preset(seeds=2)
