@@ -232,26 +232,30 @@ def id_figure(out: Path, metrics: dict) -> str:
 
 
 def _supervisor_lines(tr: dict, scales: list[str], eval_s: float) -> list[str]:
-    """The supervised ensemble against the unsupervised one: joint-side MSE and time in the fallback
-    per scale (empty without a supervised entry)."""
+    """Each supervised ensemble against the same ensemble unsupervised: joint-side MSE and time in the
+    fallback per scale (empty without a supervised entry)."""
     sup = {m: per for m, per in tr.items() if "fallback_s" in next(iter(per.values()))}
-    if not sup or "delan-ensemble" not in tr:
+    if not sup:
         return []
+    tol = next(iter(next(iter(sup.values())).values())).get("tolerance_rad", float("nan"))
     lines = [
-        "Uncertainty supervisor (the DeLaN seeds as an ensemble; hold position once the seeds' torque "
-        "spread passes the 99th percentile of its value on the 1x training data):",
+        "Uncertainty supervisor (a stack's seeds as an ensemble; hold position once the seeds' torque "
+        "spread, calibrated on the 1x test split, predicts a torque error of Kp x "
+        f"{tol:g} rad on some joint; the threshold is in units of the training torques' std):",
         "",
-        "| | " + " | ".join(scales) + " |",
-        "|---|" + "---|" * len(scales),
-        "| ensemble MSE, no supervisor | "
-        + " | ".join(f"{tr['delan-ensemble'][sc]['mse_joint']['mean']:.2e}" for sc in scales)
-        + " |",
+        "| | threshold | " + " | ".join(scales) + " |",
+        "|---|---|" + "---|" * len(scales),
     ]
     for m, per in sup.items():
+        base = m.replace("-supervised", "-ensemble")
+        thr = f"{next(iter(per.values()))['threshold']:.3g}"
+        if base in tr:
+            mse = " | ".join(f"{tr[base][sc]['mse_joint']['mean']:.2e}" for sc in scales)
+            lines.append(f"| {base} MSE, no supervisor | | {mse} |")
         mse = " | ".join(f"{per[sc]['mse_joint']['mean']:.2e}" for sc in scales)
-        lines.append(f"| {m} MSE | {mse} |")
+        lines.append(f"| {m} MSE | {thr} | {mse} |")
         lines.append(
-            f"| {m}: time in fallback (s of {eval_s:.0f}) | "
+            f"| {m}: time in fallback (s of {eval_s:.0f}) | | "
             + " | ".join(f"{per[sc]['fallback_s']['mean']:.2f}" for sc in scales)
             + " |"
         )

@@ -14,8 +14,9 @@
    ``seeds`` seeds (hardware noise seed; learned models use trained seed k). With two or more DeLaN
    seeds also ``delan-ensemble`` (the controller on the seeds' mean) and ``delan-supervised`` (the
    same under :class:`~hil_emulator.supervisor.UncertaintySupervisor`: it holds position once the
-   seeds' torque spread passes the 99th percentile of its value on the 1x training data), with the
-   time spent in that fallback per scale.
+   seeds' torque spread predicts, by its calibration on the 1x test split, a torque error that would
+   move the PD loop's equilibrium by ``SUPERVISOR_TOLERANCE_RAD`` on some joint), likewise
+   ``ffnn-ensemble`` and ``ffnn-supervised``, with the time spent in the fallback per scale.
 5. **calibrate** (two or more seeds): does the seeds' torque spread flag where a learned model is
    wrong? AUROC of the spread for the top-10 % torque errors of the seeds' mean, per model, on the
    1x test split and on recordings of the test reference at 2x..4x (:func:`calibration_by_scale`).
@@ -47,7 +48,7 @@ import numpy as np
 from experiments.control_training import fit_sysid, train_delan, train_ffnn
 from experiments.progress import Report, Steps, no_report
 from hil_emulator.controllers import CosineReference
-from learners.ensemble import EnsembleDynamics, calibrate_sets, uncertainty_threshold
+from learners.ensemble import EnsembleDynamics, calibrate_sets, tolerance_threshold
 from learners.metrics import PASSIVE_VAR_FLOOR, tau_nmse
 from sim.outputs import write_text_atomic
 
@@ -57,7 +58,9 @@ VIOLATIONS = ("none", "motor_encoder")
 CABLE_STIFFNESS = (1500.0, 1500.0, 800.0, 500.0)  # N m / rad at the joint (chosen; cable-drive order)
 DEADLINE_POLICY = "log"  # late results are applied and counted (outcomes independent of machine load)
 SKIP_S = 0.5  # s: tracking error counted after this (initial transient)
-SUPERVISOR_QUANTILE = 0.99  # the supervisor's threshold: this quantile of the 1x training data's spread
+# the supervisor holds once the seeds' spread, calibrated on the 1x test split, predicts a torque error
+# that would move the PD loop's equilibrium by this much on some joint (tolerance Kp * this, N m)
+SUPERVISOR_TOLERANCE_RAD = 0.05
 
 
 def reference(kind: str, scale: float = 1.0) -> CosineReference:
@@ -198,6 +201,17 @@ def collect(
     arrays, _ = mcap_to_dataset(path)
     arrays = {k: np.ascontiguousarray(arrays[k]) for k in ("q", "qd", "qdd", "tau")}
     return arrays, {"recorded_s": res.duration_s, "stop": res.stop_reason, "samples": len(arrays["q"])}
+
+
+def _supervised(stack, train: dict, test: dict) -> tuple[list, tuple]:
+    """The seeds of ``stack`` as one ensemble (uncertainty in units of the training torques' std) and
+    the supervisor's (ensemble, threshold): :func:`learners.ensemble.tolerance_threshold` on the 1x
+    test split for a torque tolerance of ``WAM_KP * SUPERVISOR_TOLERANCE_RAD``."""
+    from hil_emulator.controllers import WAM_KP
+
+    ens = EnsembleDynamics(stack, tau_scale=np.std(train["tau"], axis=0))
+    tol = np.asarray(WAM_KP) * SUPERVISOR_TOLERANCE_RAD
+    return [ens], (ens, tolerance_threshold(ens, test, tol))
 
 
 def calibration_by_scale(
@@ -377,6 +391,8 @@ def run(
                 batch_size=preset.batch_size,
             )
             fitted["ffnn"] = [ff.dynamics(k) for k in range(preset.model_seeds)]
+            if preset.model_seeds >= 2:
+                fitted["ffnn-ensemble"], supervised["ffnn-supervised"] = _supervised(ff, train, test)
         if "delan" in models:
             dl, _ = train_delan(
                 "wam4",
@@ -389,9 +405,7 @@ def run(
             )
             fitted["delan"] = [dl.dynamics(k) for k in range(preset.model_seeds)]  # the Warp path
             if preset.model_seeds >= 2:  # the seeds as one ensemble, and supervised by its spread
-                ens = EnsembleDynamics(dl, tau_scale=np.std(train["tau"], axis=0))
-                fitted["delan-ensemble"] = [ens]
-                supervised["delan-supervised"] = (ens, uncertainty_threshold(ens, sub, SUPERVISOR_QUANTILE))
+                fitted["delan-ensemble"], supervised["delan-supervised"] = _supervised(dl, train, test)
         stacks = {"delan": dl} if "delan" in models else {}
         stacks |= {"ffnn": ff} if "ffnn" in models else {}
         calib = {}
@@ -425,6 +439,7 @@ def run(
                 if thr is not None:
                     res[m][f"{scale:g}x"]["fallback_s"] = _stats([r["fallback_s"] for r in runs])
                     res[m][f"{scale:g}x"]["threshold"] = thr
+                    res[m][f"{scale:g}x"]["tolerance_rad"] = SUPERVISOR_TOLERANCE_RAD
             log(
                 f"{violation}/{m}: "
                 + ", ".join(f"{k} {v['mse_motor']['mean']:.2e}" for k, v in res[m].items())

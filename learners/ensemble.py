@@ -275,3 +275,33 @@ def uncertainty_threshold(ensemble: EnsembleDynamics, arrays: dict[str, np.ndarr
     )
     u = ensemble.uncertainties(tau.std(axis=0))
     return float(np.quantile(u, quantile))
+
+
+def tolerance_threshold(
+    ensemble: EnsembleDynamics, arrays: dict[str, np.ndarray], tau_tolerance, top: float = 0.1
+) -> float:
+    """The supervisor's threshold from labelled in-domain data and a tolerated torque error: the
+    uncertainty (``EnsembleDynamics.uncertainty``) at which the in-domain calibration expects the
+    seeds' mean torque to be off by ``tau_tolerance [n]`` (N m) on some joint.
+
+    At the states of ``arrays`` (``q, qd, qdd, tau [B, n]``, held out from training), per state the
+    uncertainty ``u`` and the error ``e = max_j |mean_j - tau_j| / tau_tolerance_j``; the error per
+    unit of uncertainty ``k = mean(e) / mean(u)`` over the ``top`` fraction of the states with the
+    largest ``u`` (there the error is the model's, not the labels' noise floor); returns ``1 / k``.
+    It assumes the error keeps growing in proportion to the spread out of the domain."""
+    if not 0.0 < top <= 1.0:
+        raise ValueError(f"top must be in (0, 1], got {top}")
+    tol = np.broadcast_to(np.asarray(tau_tolerance, dtype=np.float64), (ensemble.n_dof,))
+    if not np.all(np.isfinite(tol) & (tol > 0)):
+        raise ValueError(f"tau_tolerance must be positive numbers (N m), got {tau_tolerance!r}")
+    states = [np.asarray(arrays[k], dtype=np.float64) for k in ("q", "qd", "qdd")]
+    tau = np.asarray(ensemble.all.inverse(*states), dtype=np.float64)  # [S, B, n]
+    u = ensemble.uncertainties(tau.std(axis=0))
+    e = (np.abs(tau.mean(axis=0) - np.asarray(arrays["tau"], dtype=np.float64)) / tol).max(axis=-1)
+    ok = np.isfinite(u) & np.isfinite(e)
+    if ok.sum() < 2:
+        raise ValueError("tolerance_threshold needs at least 2 states with a finite spread and error")
+    u, e = u[ok], e[ok]
+    sel = np.argsort(u)[-max(2, int(round(top * u.size))) :]
+    k = e[sel].mean() / max(u[sel].mean(), np.finfo(np.float64).tiny)
+    return float(1.0 / k)

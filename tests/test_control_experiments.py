@@ -310,8 +310,9 @@ def test_cli_rejects_an_unknown_system():
 
 def test_tiny_id_control_run_with_an_ensemble_reports_the_supervisor_and_calibration(tmp_path):
     """With two DeLaN seeds the run also tracks with their ensemble mean and under the uncertainty
-    supervisor (threshold from the 1x training data), reports the time spent in the fallback, and
-    the spread's calibration on the 1x test split, a 2x recording and both mixed."""
+    supervisor (threshold from the spread's calibration on the 1x test split), reports the time spent
+    in the fallback beside the threshold, and the spread's calibration on the 1x test split, a 2x
+    recording and both mixed."""
     preset = idc.IdPreset(
         "tiny",
         collect_s=4.0,
@@ -335,6 +336,7 @@ def test_tiny_id_control_run_with_an_ensemble_reports_the_supervisor_and_calibra
     _assert_step_latency(saved["latency"]["delan-ensemble"], preset.latency_steps)
     report = (tmp_path / "report.md").read_text()
     assert "Uncertainty supervisor" in report and "delan-supervised: time in fallback" in report
+    assert "| delan-ensemble MSE, no supervisor |" in report
     assert "| delan-ensemble | " in report.split("## Controller-step latency")[1]
     cal = saved["variants"]["none"]["calibration"]
     assert set(cal) == {"delan"} and set(cal["delan"]) == {"1x", "2x", "1x+2x"}

@@ -16,7 +16,7 @@ from hil_emulator.loop import run_episode
 from hil_emulator.mcap_io import read_mcap
 from hil_emulator.mcap_writer import McapLogWriter
 from hil_emulator.supervisor import UncertaintySupervisor
-from learners.ensemble import EnsembleDynamics, uncertainty_threshold
+from learners.ensemble import EnsembleDynamics, tolerance_threshold, uncertainty_threshold
 from learners.registry import build_model
 from sim import load_system
 from sim.protocol import inverse_at, terms_at
@@ -92,6 +92,35 @@ def test_threshold_is_the_in_domain_quantile_of_the_uncertainty():
         inverse_at(ens, q[i].tolist(), qd[i].tolist(), qdd[i].tolist())
         per_state.append(ens.uncertainty)
     assert thr == pytest.approx(np.quantile(per_state, 0.9), rel=1e-9)
+
+
+def _labelled(ens, b: int, k_true: float, tol, seed: int = 3):
+    """States whose torque labels sit k_true tolerances per unit of uncertainty from the seeds' mean
+    (on joint 1), and the states' uncertainties."""
+    q, qd, qdd = _states(b, seed=seed)
+    tau = np.asarray(ens.all.inverse(q, qd, qdd))
+    u = ens.uncertainties(tau.std(axis=0))
+    label = tau.mean(axis=0)
+    label[:, 1] += k_true * u * np.asarray(tol)[1]
+    return {"q": q, "qd": qd, "qdd": qdd, "tau": label}, u
+
+
+@pytest.mark.parametrize("top", [0.1, 1.0])
+def test_tolerance_threshold_is_the_spread_that_predicts_one_tolerance(top: float):
+    """Errors in proportion to the spread (k_true tolerances per unit): the threshold is 1 / k_true."""
+    ens = EnsembleDynamics(_stack(), tau_scale=[2.0, 1.0, 1.0, 1.0])
+    tol = [10.0, 15.0, 5.0, 5.0]
+    data, _ = _labelled(ens, 200, 40.0, tol)
+    assert tolerance_threshold(ens, data, tol, top=top) == pytest.approx(1.0 / 40.0, rel=1e-9)
+
+
+def test_tolerance_threshold_ignores_the_noise_floor_of_the_least_uncertain_states():
+    ens = EnsembleDynamics(_stack())
+    tol = [10.0, 15.0, 5.0, 5.0]
+    data, u = _labelled(ens, 200, 40.0, tol)
+    low = np.argsort(u)[:100]
+    data["tau"][low, 0] += 50.0  # label noise far above the model's error where it is most certain
+    assert tolerance_threshold(ens, data, tol, top=0.1) == pytest.approx(1.0 / 40.0, rel=1e-9)
 
 
 def test_ensemble_needs_two_seeds():
