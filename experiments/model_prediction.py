@@ -406,6 +406,8 @@ def _run_parallel(
         }
         for fut in as_completed(futs):
             ds, name = futs[fut]
+            if fut.exception() is not None:  # drop the jobs not started; raise once the running ones end
+                pool.shutdown(wait=True, cancel_futures=True)
             results[(ds, name)] = fut.result()  # re-raises a worker's error (its name, epoch, seed)
             timing = results[(ds, name)][2]
             log(f"[{ds}] {name}: trained in {timing['train_s']:.0f} s, evaluated in {timing['eval_s']:.0f} s")

@@ -127,6 +127,20 @@ def test_model_prediction_parallel_workers_equal_one_process(tmp_path):
 
 
 @pytest.mark.slow
+def test_model_prediction_raises_a_worker_s_error(tmp_path):
+    """A job that fails in its worker raises its own error, with its message, in the main process."""
+    from experiments.model_prediction import quick_preset, run
+    from learners.errors import ConfigError
+
+    preset = quick_preset(seeds=2)
+    preset.epochs = {"character": {"ffnn": 2, "sysid": 1}}
+    preset.lr = -1.0  # refused by every job's TrainConfig
+    kw = dict(preset=preset, models=("ffnn", "sysid"), datasets=("character",), progress=False)
+    with pytest.raises(ConfigError, match="lr_min must be in"):
+        run(tmp_path, log=lambda *_: None, workers=2, **kw)
+
+
+@pytest.mark.slow
 def test_model_prediction_writes_the_contract(tmp_path):
     """Tiny budgets, two fast models: the run folder holds metrics.json in the documented layout."""
     from experiments.model_prediction import quick_preset, run
