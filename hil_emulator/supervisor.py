@@ -47,8 +47,9 @@ class SupervisorState:
 class UncertaintySupervisor:
     """``controller`` (its model ``ensemble``) with an uncertainty watch and a ``fallback`` (module
     docstring). ``threshold``: on ``ensemble.uncertainty`` (e.g. from
-    :func:`learners.ensemble.uncertainty_threshold`); ``persist`` calls over it to trip; ``kp``, ``kd``
-    ``[n]``: the hold's PD gains (N m / rad, N m s / rad); ``motor``: the nominal motor law."""
+    :func:`learners.ensemble.tolerance_threshold` or ``uncertainty_threshold``); ``persist`` calls
+    over it to trip; ``kp``, ``kd`` ``[n]``: the hold's PD gains (N m / rad, N m s / rad);
+    ``motor``: the nominal motor law."""
 
     def __init__(
         self,

@@ -264,17 +264,21 @@ class EnsembleDynamics:
         return h, b, kinetic_energy_at(h, qd_energy), stats[k + n * n + 1]
 
 
+def _seed_torques(ensemble: EnsembleDynamics, arrays: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """Every seed's tau ``[S, B, n]`` at the states of ``arrays`` (``q, qd, qdd [B, n]``; one batched
+    all-seeds evaluation) and the states' uncertainty ``[B]`` (``EnsembleDynamics.uncertainty``)."""
+    states = [np.asarray(arrays[k], dtype=np.float64) for k in ("q", "qd", "qdd")]
+    tau = np.asarray(ensemble.all.inverse(*states), dtype=np.float64)
+    return tau, ensemble.uncertainties(tau.std(axis=0))
+
+
 def uncertainty_threshold(ensemble: EnsembleDynamics, arrays: dict[str, np.ndarray], quantile: float = 0.99):
     """The supervisor's threshold from in-domain data: the ``quantile`` of the ensemble's
     single-state tau uncertainty (``EnsembleDynamics.uncertainty``) over the states of ``arrays``
     (``q, qd, qdd`` ``[B, n]``), from one batched all-seeds evaluation."""
     if not 0.0 < quantile < 1.0:
         raise ValueError(f"quantile must be in (0, 1), got {quantile}")
-    tau = np.asarray(
-        ensemble.all.inverse(*(np.asarray(arrays[k], dtype=np.float64) for k in ("q", "qd", "qdd")))
-    )
-    u = ensemble.uncertainties(tau.std(axis=0))
-    return float(np.quantile(u, quantile))
+    return float(np.quantile(_seed_torques(ensemble, arrays)[1], quantile))
 
 
 def tolerance_threshold(
@@ -294,9 +298,7 @@ def tolerance_threshold(
     tol = np.broadcast_to(np.asarray(tau_tolerance, dtype=np.float64), (ensemble.n_dof,))
     if not np.all(np.isfinite(tol) & (tol > 0)):
         raise ValueError(f"tau_tolerance must be positive numbers (N m), got {tau_tolerance!r}")
-    states = [np.asarray(arrays[k], dtype=np.float64) for k in ("q", "qd", "qdd")]
-    tau = np.asarray(ensemble.all.inverse(*states), dtype=np.float64)  # [S, B, n]
-    u = ensemble.uncertainties(tau.std(axis=0))
+    tau, u = _seed_torques(ensemble, arrays)
     e = (np.abs(tau.mean(axis=0) - np.asarray(arrays["tau"], dtype=np.float64)) / tol).max(axis=-1)
     ok = np.isfinite(u) & np.isfinite(e)
     if ok.sum() < 2:
