@@ -22,7 +22,8 @@ LABELS = {
     "sysid": "system identification",
 }
 COLUMNS = (
-    ("tau_nmse", "τ nMSE"),
+    ("tau_native_nmse", "τ nMSE"),
+    ("tau_nmse", "τ nMSE from (q, q̇, q̈)"),
     ("inertial_nmse", "Hq̈ nMSE"),
     ("coriolis_nmse", "c nMSE"),
     ("gravity_nmse", "g nMSE"),
@@ -32,6 +33,9 @@ COLUMNS = (
     ("energy_drift_J", "energy drift (J)"),
     ("energy_track_J", "energy tracking RMS (J)"),
 )
+
+
+TAU = "tau_native_nmse"  # the torque nMSE the paper's table and checks compare
 
 
 def _fmt(m: dict | None, key: str) -> str:
@@ -53,7 +57,12 @@ def write_report(path: Path, metrics: dict, preset, timings: dict, wall: float) 
         "paper values (10 seeds) from Lutter & Peters' table.",
         "",
         "Protocol: τ nMSE and its components on the test letters (character) or on a held-out i.i.d. "
-        "uniform sample (uniform); black-box components via f⁻¹ at structured points; VPT = first time "
+        "uniform sample (uniform). τ nMSE is the paper's: each model's inverse in its own phase-space "
+        "coordinates, (q, q̇, q̈) for the Lagrangian models and the FF-NN, the observed (q, p, ṗ) for "
+        "the Hamiltonian models (τ = ṗ + ∂H/∂q; the paper compares them 'when the corresponding phase "
+        "space coordinates are observed'); 'τ nMSE from (q, q̇, q̈)' gives every model the same inputs "
+        "(a Hamiltonian model then solves ∂H/∂p = q̇ for p and needs its Hessian for ṗ). Black-box "
+        "components via f⁻¹ at structured points; VPT = first time "
         "the squared joint-angle error exceeds 1e-2 rad² against the true model integrated with the same "
         f"RK4/ZOH protocol (character {preset.substeps_character}, "
         f"uniform {preset.substeps_uniform} substeps); "
@@ -99,7 +108,7 @@ def write_report(path: Path, metrics: dict, preset, timings: dict, wall: float) 
 
         for s in ("delan-structured", "hnn-structured"):
             if s in m and "ffnn" in m:
-                ok_tau = mean(s, "tau_nmse") < mean("ffnn", "tau_nmse")
+                ok_tau = mean(s, TAU) < mean("ffnn", TAU)
                 ok_vpt = mean(s, "vpt_s") > mean("ffnn", "vpt_s")
                 lines.append(
                     f"- [{ds}] {s} beats ffnn on τ nMSE: {'yes' if ok_tau else 'NO'}; on VPT: "
@@ -107,12 +116,12 @@ def write_report(path: Path, metrics: dict, preset, timings: dict, wall: float) 
                 )
         for s, b in (("delan-structured", "delan-blackbox"), ("hnn-structured", "hnn-blackbox")):
             if s in m and b in m:
-                ok = mean(s, "tau_nmse") < mean(b, "tau_nmse")
+                ok = mean(s, TAU) < mean(b, TAU)
                 lines.append(f"- [{ds}] {s} beats {b} on τ nMSE: {'yes' if ok else 'NO'}")
         for s in ("delan-structured", "hnn-structured"):
             if s in m:
                 p_tau, p_vpt = PAPER[ds][s][0], float(PAPER[ds][s][1].split()[0])
-                tau, vpt = mean(s, "tau_nmse"), mean(s, "vpt_s")
+                tau, vpt = mean(s, TAU), mean(s, "vpt_s")
                 lines.append(
                     f"- [{ds}] {s} within 3x of the paper: τ nMSE {tau:.1e} vs {p_tau:.1e} "
                     f"({'yes' if tau <= 3 * p_tau else 'NO'}), VPT {vpt:.2f} vs {p_vpt:.2f} s "
@@ -163,7 +172,8 @@ def budget_section(timings: dict) -> list[str]:
             "",
             f"## Training budget ({ds}): held-out τ nMSE against Adam epochs and L-BFGS iterations",
             "",
-            "Median over seeds. 'tail' = the value at the phase's end over its value at the start of the "
+            "Median over seeds of the τ nMSE column's metric (each model's native coordinates). "
+            "'tail' = the value at the phase's end over its value at the start of the "
             "last half of its log budget; above 0.5 the curve has flattened (figure `fig_budget_"
             + ds
             + ".png`).",

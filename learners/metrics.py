@@ -33,6 +33,7 @@ import torch
 from learners.errors import EnergyNotAvailableError
 from learners.losses import rk4_rollout
 from learners.models.base import StackedModel
+from sim.errors import DatasetError
 
 VPT_PRESETS = {"paper": 1e-2, "botev": 0.025}
 VAR_FLOOR = 1e-12  # absolute floor of a joint's target variance in the nMSE (SI units squared)
@@ -80,18 +81,46 @@ def tau_nmse(model, arrays: dict[str, np.ndarray], rel_floor: float = 0.0) -> fl
     return float(nmse(pred[None], tau, rel_floor=rel_floor)[0])
 
 
-def stacked_tau_nmse(model: StackedModel, arrays: dict[str, np.ndarray], chunk: int = 4096) -> np.ndarray:
-    """Per-seed torque nMSE ``[S]`` of a stacked model's inverse model on ``arrays`` ``{q, qd, qdd,
-    tau}`` ``[B, n]`` (samples with a non-finite prediction left out, as in :func:`inverse_metrics`;
-    NaN for a seed without one finite prediction)."""
-    q, qd, qdd, tau = (np.asarray(arrays[k], dtype=np.float64) for k in ("q", "qd", "qdd", "tau"))
+NATIVE_INVERSE_KEYS = ("q", "p", "pdot")  # a Hamiltonian model's inverse inputs (observed momentum)
+
+
+def native_inverse_keys(model: StackedModel) -> tuple[str, str, str]:
+    """The inputs of ``model``'s inverse in its own phase-space coordinates: ``(q, p, pdot)`` for a
+    Hamiltonian model (``tau = pdot + dH/dq``, the paper's protocol "when the corresponding phase
+    space coordinates are observed"), ``(q, qd, qdd)`` otherwise."""
+    return NATIVE_INVERSE_KEYS if model.coords == "p" else ("q", "qd", "qdd")
+
+
+def stacked_inverse(
+    model: StackedModel, arrays: dict[str, np.ndarray], native: bool = False, chunk: int = 4096
+) -> np.ndarray:
+    """Every seed's torque ``[S, B, n]`` at the states of ``arrays`` (``[B, n]`` each): the inverse
+    model at ``(q, qd, qdd)``, or with ``native`` at :func:`native_inverse_keys` (a Hamiltonian
+    model then needs the observed ``p`` and ``pdot``: :class:`sim.errors.DatasetError` naming them if
+    absent). Non-finite predictions stay NaN.
+    """
+    keys = native_inverse_keys(model) if native else ("q", "qd", "qdd")
+    missing = [k for k in keys if k not in arrays]
+    if missing:
+        raise DatasetError(f"{model.name}: its {'native ' if native else ''}inverse needs arrays {missing}")
+    fn = model.inverse_native_t if keys == NATIVE_INVERSE_KEYS else model.inverse_t
+    x = [np.asarray(arrays[k], dtype=np.float64) for k in keys]
     preds = []
-    for s in range(0, len(q), chunk):
+    for s in range(0, len(x[0]), chunk):
         with torch.no_grad():
-            preds.append(_np(model.inverse_t(*(_t(model, x[s : s + chunk]) for x in (q, qd, qdd)))))
-    pred = np.concatenate(preds, axis=1)
+            preds.append(_np(fn(*(_t(model, v[s : s + chunk]) for v in x))))
+    return np.concatenate(preds, axis=1)
+
+
+def stacked_tau_nmse(
+    model: StackedModel, arrays: dict[str, np.ndarray], native: bool = False, chunk: int = 4096
+) -> np.ndarray:
+    """Per-seed torque nMSE ``[S]`` of a stacked model's inverse model (:func:`stacked_inverse`, at
+    ``(q, qd, qdd)`` or ``native``) against ``arrays["tau"]`` (samples with a non-finite prediction left
+    out, as in :func:`inverse_metrics`; NaN for a seed without one finite prediction)."""
+    pred = stacked_inverse(model, arrays, native, chunk)
     ok = np.isfinite(pred).all(-1)
-    return nmse(np.nan_to_num(pred), tau, ok)
+    return nmse(np.nan_to_num(pred), np.asarray(arrays["tau"], dtype=np.float64), ok)
 
 
 def budget_points(budget: int, points: int) -> list[int]:
@@ -169,12 +198,18 @@ def inverse_metrics(
     """tau / inertial / coriolis / gravity nMSE and forward-model state error, per seed.
 
     ``test`` needs ``q, qd, qdd, tau`` and, for the components, ``m`` (= H qdd), ``c``, ``g``.
+    ``tau_native_nmse``: the torque nMSE in the model's own coordinates (:func:`native_inverse_keys`;
+    for a Hamiltonian model only where ``test`` has ``p`` and ``pdot``), the paper's protocol.
     """
     qdd, tau = (np.asarray(test[k], dtype=np.float64) for k in ("qdd", "tau"))
     cat = seed_predictions(model, test, chunk, structure=False)
     valid = cat["valid"] & np.isfinite(cat["qdd"]).all(-1)
     inv_ok = np.isfinite(cat["tau"]).all(-1)
     res = {"tau_nmse": nmse(np.nan_to_num(cat["tau"]), tau, inv_ok)}
+    if model.coords != "p":
+        res["tau_native_nmse"] = res["tau_nmse"]  # the same inputs (q, qd, qdd)
+    elif all(k in test for k in NATIVE_INVERSE_KEYS):
+        res["tau_native_nmse"] = stacked_tau_nmse(model, test, native=True, chunk=chunk)
     for key, name in (("m", "inertial_nmse"), ("c", "coriolis_nmse"), ("g", "gravity_nmse")):
         if key in test:
             ok = np.isfinite(cat[key]).all(-1)

@@ -21,10 +21,36 @@ import torch
 ACTIVATIONS = ("tanh", "softplus", "sigmoid")
 
 
+class _Tanh(torch.autograd.Function):
+    """``tanh(a) = 2 sigmoid(2a) - 1`` with the backward ``g (1 - y^2)`` of ``aten.tanh_backward``.
+
+    torch's CPU ``tanh`` kernel is the slowest elementwise op of these networks: on the AVX-512 CPUs
+    measured (AMD EPYC Zen 5, torch 2.13, one thread) it costs ~3.7 ns per float32 element (5.9 ms
+    for a ``[10, 2459, 64]`` hidden layer) against ~0.6 ns for ``sigmoid``, and was 31 % of the
+    FF-NN's full-batch training closure. This form costs ~1.5 ns per element; its absolute error is
+    within 2 ulp of 1 (float32: 1.8e-7 against tanh's 6e-8; float64: 3e-16)."""
+
+    @staticmethod
+    def forward(ctx, a: torch.Tensor) -> torch.Tensor:
+        y = torch.sigmoid(a * 2.0).mul_(2.0).sub_(1.0)
+        ctx.save_for_backward(y)
+        return y
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor) -> torch.Tensor:
+        (y,) = ctx.saved_tensors
+        return torch.ops.aten.tanh_backward(grad, y)
+
+
+def tanh(a: torch.Tensor) -> torch.Tensor:
+    """The hidden layers' ``tanh`` (:class:`_Tanh`: same values to 2 ulp of 1, ~4x faster on CPU)."""
+    return _Tanh.apply(a)
+
+
 def activation_derivs(name: str, a: torch.Tensor, order: int):
     """Return ``(sigma(a), sigma'(a), sigma''(a))`` (the derivatives only up to ``order``)."""
     if name == "tanh":
-        y = torch.tanh(a)
+        y = tanh(a)
         d1 = 1.0 - y * y if order >= 1 else None
         d2 = -2.0 * y * d1 if order >= 2 else None
     elif name == "softplus":

@@ -10,11 +10,13 @@ from figure_checks import assert_png_size
 
 from experiments import model_prediction_report as mpr
 from learners.metrics import (
+    NATIVE_INVERSE_KEYS,
     energy_drift,
     energy_tracking_error,
     inverse_metrics,
     nmse,
     rollout,
+    stacked_tau_nmse,
     summarize,
     valid_prediction_time,
 )
@@ -94,6 +96,50 @@ def test_true_parameters_give_exact_metrics_and_conserved_energy():
     assert energy_drift(ro["energy"]).max() < 1e-6
 
 
+def _phase_space_test_set(n: int = 300) -> dict:
+    """True pendulum states with the momentum p = M q̇ and its rate ṗ = M q̈ + Ṁ q̇ (Ṁ by a central
+    difference of M along q̇), as the model-prediction data sets store them."""
+    truth = _truth()
+    rng = np.random.default_rng(1)
+    q, qd, qdd = (rng.uniform(-2, 2, (n, 2)) for _ in range(3))
+    h = 1e-6
+    m_dot = (truth.mass_matrix(q + h * qd) - truth.mass_matrix(q - h * qd)) / (2 * h)
+    p = np.einsum("bij,bj->bi", truth.mass_matrix(q), qd)
+    pdot = np.einsum("bij,bj->bi", truth.mass_matrix(q), qdd) + np.einsum("bij,bj->bi", m_dot, qd)
+    return dict(q=q, qd=qd, qdd=qdd, p=p, pdot=pdot, tau=truth.inverse(q, qd, qdd))
+
+
+def test_native_torque_of_a_hamiltonian_model_reads_p_and_pdot_not_qd_and_qdd():
+    """The paper's protocol: a Hamiltonian model's torque from the observed (q, p, ṗ). Scrambling q̇
+    and q̈ changes the (q, q̇, q̈) torque nMSE and leaves the native one bit-identical."""
+    model = build_model("hnn-blackbox", 2, [0, 1])
+    test = _phase_space_test_set()
+    scrambled = dict(test, qd=test["qd"][::-1].copy(), qdd=-test["qdd"])
+    a, b = inverse_metrics(model, test), inverse_metrics(model, scrambled)
+    np.testing.assert_array_equal(a["tau_native_nmse"], b["tau_native_nmse"])
+    assert not np.allclose(a["tau_nmse"], b["tau_nmse"])
+    np.testing.assert_array_equal(a["tau_native_nmse"], stacked_tau_nmse(model, test, native=True))
+
+
+def test_native_torque_of_a_lagrangian_model_is_its_torque():
+    model = build_model("sysid", 2, [0])
+    res = inverse_metrics(model, _phase_space_test_set())
+    np.testing.assert_array_equal(res["tau_native_nmse"], res["tau_nmse"])
+    assert res["tau_native_nmse"][0] < EXACT_NMSE * 1e3  # the true parameters
+
+
+@pytest.mark.parametrize("missing", NATIVE_INVERSE_KEYS[1:])
+def test_native_torque_without_the_momentum_names_the_missing_array(missing):
+    from sim.errors import DatasetError
+
+    model = build_model("hnn-blackbox", 2, [0])
+    test = _phase_space_test_set(20)
+    del test[missing]
+    with pytest.raises(DatasetError, match=f"'{missing}'"):
+        stacked_tau_nmse(model, test, native=True)
+    assert "tau_native_nmse" not in inverse_metrics(model, test)  # absent, not a wrong value
+
+
 def test_energy_tracking_is_zero_for_the_true_model_and_sees_a_wrong_mass():
     """sysid at the true parameters tracks the true energy up to a constant; a scaled-up
     mass matrix (kinetic energy off by 10 %) shows up as a tracking error."""
@@ -156,7 +202,8 @@ def test_model_prediction_writes_the_contract(tmp_path):
     for ds in metrics.values():
         assert set(ds) == {"ffnn", "sysid"}
         for m in ds.values():
-            for key in ("tau_nmse", "inertial_nmse", "coriolis_nmse", "gravity_nmse", "state_error", "vpt_s"):
+            keys = ("tau_nmse", "tau_native_nmse", "inertial_nmse", "coriolis_nmse", "gravity_nmse")
+            for key in (*keys, "state_error", "vpt_s"):
                 per_seed = np.array([np.nan if v is None else v for v in m[key]["per_seed"]], dtype=float)
                 assert len(per_seed) == 2 and np.isfinite(per_seed).any(), key
                 assert m[key]["mean"] == pytest.approx(np.nanmean(per_seed), rel=STAT_RTOL), key

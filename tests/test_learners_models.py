@@ -14,6 +14,7 @@ from sim.protocol import DynamicsModel
 IDENTITY_TOL = 1e-9  # forward o inverse in float64
 SYSID_PRED_TOL = 1e-10  # relative torque error of the recovered parameters
 README_TOL = 1e-5  # README constants are rounded to 6 digits
+TANH_TOL = {torch.float32: 2.5e-7, torch.float64: 5e-16}  # learners.nets.tanh vs torch.tanh (2 ulp of 1)
 SEEDS = [3, 5, 7]
 PHYSICS_MODELS = ["delan-structured", "hnn-structured", "delan-blackbox", "hnn-blackbox", "sysid"]
 
@@ -144,6 +145,21 @@ def test_warp_bridge_agrees_with_reference():
     np.testing.assert_allclose(
         fast.forward_t(q, qd, qdd)[0].detach(), ref.forward_t(q, qd, qdd)[0].detach(), atol=1e-10
     )
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_hidden_layer_tanh_equals_torch_tanh_and_its_derivatives(dtype):
+    """learners.nets.tanh (2 sigmoid(2a) - 1): values within 2 ulp of 1 of torch.tanh over the range
+    where tanh saturates, the first and second derivatives those of tanh (gradcheck in float64)."""
+    from learners.nets import tanh
+
+    a = torch.linspace(-12.0, 12.0, 20001, dtype=dtype)
+    assert (tanh(a) - torch.tanh(a)).abs().max().item() <= TANH_TOL[dtype]
+    assert tanh(torch.zeros(3, dtype=dtype)).abs().max().item() == 0.0  # odd: exactly 0 at 0
+    x = torch.linspace(-3.0, 3.0, 7, dtype=torch.float64, requires_grad=True)
+    (g,) = torch.autograd.grad(tanh(x).sum(), x, create_graph=True)
+    torch.testing.assert_close(g, 1.0 - torch.tanh(x) ** 2, rtol=1e-14, atol=1e-15)
+    assert torch.autograd.gradcheck(tanh, (x,)) and torch.autograd.gradgradcheck(tanh, (x,))
 
 
 @pytest.mark.parametrize("activation", ["tanh", "softplus", "sigmoid"])
