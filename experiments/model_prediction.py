@@ -321,8 +321,12 @@ def _estimated_cost(preset: Preset, ds: str, name: str, n: int) -> float:
     """Relative training cost (for longest-first scheduling) of ``n`` training samples: samples seen,
     Adam and L-BFGS."""
     n_ref = preset.refine_samples.get(ds, 0) or n
-    # per-epoch cost relative to the structured DeLaN (benchmarks.training on the Intel Xeon @ 2.00GHz)
-    per_sample = {"delan-blackbox": 0.45, "hnn-blackbox": 0.3, "ffnn": 0.2, "sysid": 0.0}.get(name, 1.0)
+    # cost per sample-step relative to the structured DeLaN: the full preset's 10-seed training times on
+    # an AMD EPYC Zen 5 (README), over Adam and L-BFGS together (39.7 us per sample-step for the
+    # character DeLaN; black-box Lagrangian 1.29x character / 0.98x uniform, black-box Hamiltonian
+    # 0.70x / 1.09x, FF-NN 0.87x / 0.76x); the old per-epoch Adam ratios (0.45, 0.3, 0.2) started the
+    # black-box Hamiltonian's 10000-iteration character job after shorter ones
+    per_sample = {"delan-blackbox": 1.1, "hnn-blackbox": 0.9, "ffnn": 0.8, "sysid": 0.0}.get(name, 1.0)
     work = preset.epochs[ds].get(name, 100) * n + 1.1 * preset.refine.get(ds, {}).get(name, 0) * n_ref
     return per_sample * work
 
