@@ -25,10 +25,11 @@ class _Tanh(torch.autograd.Function):
     """``tanh(a) = 2 sigmoid(2a) - 1`` with the backward ``g (1 - y^2)`` of ``aten.tanh_backward``.
 
     torch's CPU ``tanh`` kernel is the slowest elementwise op of these networks: on the AVX-512 CPUs
-    measured (AMD EPYC Zen 5, torch 2.13, one thread) it costs ~3.7 ns per float32 element (5.9 ms
-    for a ``[10, 2459, 64]`` hidden layer) against ~0.6 ns for ``sigmoid``, and was 31 % of the
-    FF-NN's full-batch training closure. This form costs ~1.5 ns per element; its absolute error is
-    within 2 ulp of 1 (float32: 1.8e-7 against tanh's 6e-8; float64: 3e-16)."""
+    measured (AMD EPYC Zen 5, torch 2.13, one thread) it costs 3-3.7 ns per float32 element (4.8-5.9
+    ms for a ``[10, 2459, 64]`` hidden layer) against ~0.6 ns for ``sigmoid``, and was 31 % of the
+    FF-NN's full-batch training closure. This form costs ~0.8 ns per element (1.2 ms; forward and
+    backward 3.0 ms against 6.1 ms); its absolute error is within 2 ulp of 1 (float32: 1.8e-7 against
+    tanh's 6e-8; float64: 3e-16)."""
 
     @staticmethod
     def forward(ctx, a: torch.Tensor) -> torch.Tensor:
