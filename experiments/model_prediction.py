@@ -44,11 +44,13 @@ from learners.metrics import (
     summarize,
     valid_prediction_time,
 )
-from learners.training import Trainer, make_config
+from learners.training import TrainConfig, Trainer, make_config
 from sim.outputs import write_text_atomic
 
 MODELS = ("delan-structured", "delan-blackbox", "hnn-structured", "hnn-blackbox", "ffnn", "sysid")
 DATASETS = ("character", "uniform")
+DEFAULT_HISTORY = TrainConfig.refine_history  # L-BFGS memory of a model its preset does not name
+HISTORY_COST = 0.25 / 150  # relative L-BFGS iteration cost per pair of memory above DEFAULT_HISTORY
 
 # Paper (Lutter & Peters), 10 seeds: tau nMSE and VPT (s) on the test sets (/work/shared/data/README.md).
 PAPER = {
@@ -81,6 +83,8 @@ class Preset:
     epochs: dict = field(default_factory=dict)
     refine: dict = field(default_factory=dict)
     refine_samples: dict = field(default_factory=dict)  # {dataset: L-BFGS subset size (0: all)}
+    # {dataset: {model: L-BFGS memory (pairs)}}; unnamed: DEFAULT_HISTORY
+    refine_history: dict = field(default_factory=dict)
     lr: float = 1e-4
     lr_schedule: str = "constant"
     lr_min: float = 1e-6
@@ -113,12 +117,24 @@ def full_preset(seeds: int = 10) -> Preset:
     table"): on the character set it still fell 3.7x over its last doubling to 3000 iterations (3.3e-7,
     3.3x the paper's), so it gets 4000; on the uniform set it fell only 1.5x from 2721 to 6000 iterations
     (4.3e-5 to 3.0e-5, both well below the paper's 2.1e-4). The black-box
-    Hamiltonian's character budget follows its native-coordinate curve (the paper's protocol): 3 seeds,
-    held-out tau nMSE 2.5e-6 after 1561 iterations, 6.7e-7 after 3534, 2.0e-7 after 8000, still ~3x per
-    doubling, so it gets 10000 (the paper: 5.5e-8). The hour pays for it with two budgets whose values
+    Hamiltonian and the FF-NN keep 200 L-BFGS pairs on the character set instead of 50 (3 seeds, one
+    core, AMD EPYC Zen 5): the black-box Hamiltonian's held-out tau nMSE (native coordinates, the
+    paper's protocol) after 3000 iterations is 2.9e-7 with 200 pairs against 8.6e-7 with 50, and 1.2e-7
+    after 6000 (its seeds reach their float32 round-off floor between 4800 and 6000; train 7.3e-8), where
+    50 pairs took 10000 iterations to 1.7e-7 (10 seeds; the paper: 5.5e-8). The FF-NN's is 4.4e-5 after
+    2000 iterations with 200 pairs against 7.5e-5 with 50, and 2.1e-5 after 4000, each iteration ~30 %
+    dearer. The FF-NN is data-limited, not optimiser-limited: its training-set tau nMSE falls 11x from
+    2000 to 4000 iterations (5.2e-6 to 4.8e-7, below the paper's held-out 2.2e-6) while the held-out
+    letters' falls 2x per doubling; a wider net (128: 6.5e-5 after 2000), a third layer (9.2e-5),
+    softplus (1.1e-4), raw angles instead of sin/cos (1.1e-4), an L2 penalty (1e-9..1e-6) and 5x the
+    Adam epochs (6.5e-5) do no better. The structured DeLaN keeps 50 pairs: with 100 or 200 its seeds
+    stop at their round-off floor after 530-1970 iterations (1.1e-7 / 2.1e-7), no better than 50 pairs
+    after 3000 (1.2e-7). The hour pays for it with two budgets whose values
     are already below the paper's: the structured Hamiltonian's character set (native tau
     nMSE 1.3e-8 after 6000 iterations, the paper's 1.8e-8) gets 4000, the black-box Lagrangian's uniform
-    set (5.6e-5 after 1449 iterations, 3.1e-5 after 3000; the paper's 2.1e-4) 2000.
+    set (5.6e-5 after 1449 iterations, 3.1e-5 after 3000; the paper's 2.1e-4) 2000; and the longer
+    character runs above with the uniform set's black-box Hamiltonian (4.4e-6 after 1500 iterations, the
+    paper's 3.3e-5) and FF-NN (3.0e-5 after 2000, the paper's 5.8e-5), which get 1000 and 1500.
     """
     return Preset(
         "full",
@@ -129,11 +145,12 @@ def full_preset(seeds: int = 10) -> Preset:
         },
         refine={
             "character": _per_model(
-                3000, delan_blackbox=4000, hnn_structured=4000, hnn_blackbox=10000, ffnn=2000
+                3000, delan_blackbox=4000, hnn_structured=4000, hnn_blackbox=6000, ffnn=3000
             ),
-            "uniform": _per_model(6000, delan_blackbox=2000, hnn_blackbox=1500, ffnn=2000),
+            "uniform": _per_model(6000, delan_blackbox=2000, hnn_blackbox=1000, ffnn=1500),
         },
         refine_samples={"uniform": 5000},
+        refine_history={"character": {"hnn-blackbox": 200, "ffnn": 200}},
         lr=3e-3,
         lr_schedule="cosine",
         lr_min=1e-5,
@@ -293,6 +310,7 @@ def train_config(preset: Preset, ds: str, name: str, progress: bool = True):
         epochs=preset.epochs[ds].get(name, 100),
         refine_iters=preset.refine.get(ds, {}).get(name, 0),
         refine_samples=preset.refine_samples.get(ds, 0),
+        refine_history=preset.refine_history.get(ds, {}).get(name, DEFAULT_HISTORY),
         lr=preset.lr,
         lr_schedule=preset.lr_schedule,
         lr_min=preset.lr_min,
@@ -327,7 +345,13 @@ def _estimated_cost(preset: Preset, ds: str, name: str, n: int) -> float:
     # 0.70x / 1.09x, FF-NN 0.87x / 0.76x); the old per-epoch Adam ratios (0.45, 0.3, 0.2) started the
     # black-box Hamiltonian's 10000-iteration character job after shorter ones
     per_sample = {"delan-blackbox": 1.1, "hnn-blackbox": 0.9, "ffnn": 0.8, "sysid": 0.0}.get(name, 1.0)
-    work = preset.epochs[ds].get(name, 100) * n + 1.1 * preset.refine.get(ds, {}).get(name, 0) * n_ref
+    # a longer L-BFGS memory: +20 % per iteration for the black-box Hamiltonian and +33 % for the FF-NN
+    # at 200 pairs against 50 (3 seeds, character set, one core)
+    memory = 1.0 + HISTORY_COST * (
+        preset.refine_history.get(ds, {}).get(name, DEFAULT_HISTORY) - DEFAULT_HISTORY
+    )
+    iters = preset.refine.get(ds, {}).get(name, 0)
+    work = preset.epochs[ds].get(name, 100) * n + 1.1 * memory * iters * n_ref
     return per_sample * work
 
 

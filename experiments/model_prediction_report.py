@@ -8,6 +8,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from learners.training import TrainConfig
 from sim.outputs import save_figure_atomic, write_text_atomic
 
 if TYPE_CHECKING:
@@ -78,6 +79,11 @@ def write_report(path: Path, metrics: dict, preset, timings: dict, wall: float) 
             f" {ds.capitalize()} set: L-BFGS on a fixed {n}-sample subset of its training set."
             for ds, n in preset.refine_samples.items()
             if n
+        )
+        + "".join(
+            f" L-BFGS memory {m} pairs for the {ds} set's {name} (the others {TrainConfig.refine_history})."
+            for ds, per in preset.refine_history.items()
+            for name, m in per.items()
         ),
         "",
     ]
