@@ -48,6 +48,7 @@ LIMITS: dict[str, tuple[float, str]] = {
     "epochs": (100_000, "epochs"),
     "width": (4_096, "units"),
     "depth": (16, "layers"),
+    "history": (1_000, "pairs"),  # L-BFGS memory: seeds x 2 history x parameters float64 values
     "duration": (600.0, "s"),  # an HIL recording: ~0.2 GB at 2 DoF (see recording_bytes)
     "substeps": (100, "substeps"),
     "episodes": (16_384, "episodes"),  # a fleet: traces of ~0.8 GB at 2 DoF and 10 s

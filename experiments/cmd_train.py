@@ -62,6 +62,7 @@ def register(sub) -> None:
         ("lr-min", float),
         ("refine-iters", int),
         ("refine-samples", int),
+        ("refine-history", int),
         ("actuator-penalty", float),
     ):
         tr.add_argument(f"--{name}", type=typ, default=None)
@@ -157,6 +158,7 @@ def _check_train_args(args) -> None:
     C.check_int("--epochs", args.epochs, minimum=1, limit="epochs", force=args.force)
     C.check_int("--width", args.width, minimum=1, limit="width", force=args.force)
     C.check_int("--depth", args.depth, minimum=1, limit="depth", force=args.force)
+    C.check_int("--refine-history", args.refine_history, minimum=1, limit="history", force=args.force)
 
 
 def _checkpoint_bytes(trainer) -> int:
@@ -208,6 +210,7 @@ def _train(args) -> int:
         lr_schedule=args.lr_schedule,
         refine_iters=args.refine_iters,
         refine_samples=args.refine_samples,
+        refine_history=args.refine_history,
         friction=args.friction,
         actuator=args.actuator,
         actuator_penalty=args.actuator_penalty,

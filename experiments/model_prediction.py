@@ -129,12 +129,13 @@ def full_preset(seeds: int = 10) -> Preset:
     softplus (1.1e-4), raw angles instead of sin/cos (1.1e-4), an L2 penalty (1e-9..1e-6) and 5x the
     Adam epochs (6.5e-5) do no better. The structured DeLaN keeps 50 pairs: with 100 or 200 its seeds
     stop at their round-off floor after 530-1970 iterations (1.1e-7 / 2.1e-7), no better than 50 pairs
-    after 3000 (1.2e-7). The hour pays for it with two budgets whose values
-    are already below the paper's: the structured Hamiltonian's character set (native tau
-    nMSE 1.3e-8 after 6000 iterations, the paper's 1.8e-8) gets 4000, the black-box Lagrangian's uniform
-    set (5.6e-5 after 1449 iterations, 3.1e-5 after 3000; the paper's 2.1e-4) 2000; and the longer
-    character runs above with the uniform set's black-box Hamiltonian (4.4e-6 after 1500 iterations, the
-    paper's 3.3e-5) and FF-NN (3.0e-5 after 2000, the paper's 5.8e-5), which get 1000 and 1500.
+    after 3000 (1.2e-7). The hour pays for them with budgets whose values are below or
+    near the paper's (the 10-seed curves of the run with the previous budgets, 60.5 min alone on 2
+    cores of an AMD EPYC Zen 5): the structured Hamiltonian's character set (held-out tau nMSE 7.8e-8
+    after 1882 iterations, 2.1e-8 after 4000; the paper's 1.8e-8) gets 3000; the black-box Lagrangian's
+    uniform set (1.1e-4 after 1002, 5.4e-5 after 2000; the paper's 2.1e-4) 1500; the black-box
+    Hamiltonian's (2.3e-5 after 534, 7.7e-6 after 1000; the paper's 3.3e-5) 1000 and the FF-NN's (7.2e-5
+    after 772, 4.0e-5 after 1500; the paper's 5.8e-5) 1500.
     """
     return Preset(
         "full",
@@ -145,9 +146,9 @@ def full_preset(seeds: int = 10) -> Preset:
         },
         refine={
             "character": _per_model(
-                3000, delan_blackbox=4000, hnn_structured=4000, hnn_blackbox=6000, ffnn=3000
+                3000, delan_blackbox=4000, hnn_structured=3000, hnn_blackbox=6000, ffnn=3000
             ),
-            "uniform": _per_model(6000, delan_blackbox=2000, hnn_blackbox=1000, ffnn=1500),
+            "uniform": _per_model(6000, delan_blackbox=1500, hnn_blackbox=1000, ffnn=1500),
         },
         refine_samples={"uniform": 5000},
         refine_history={"character": {"hnn-blackbox": 200, "ffnn": 200}},

@@ -81,9 +81,11 @@ def write_report(path: Path, metrics: dict, preset, timings: dict, wall: float) 
             if n
         )
         + "".join(
-            f" L-BFGS memory {m} pairs for the {ds} set's {name} (the others {TrainConfig.refine_history})."
+            f" L-BFGS memory on the {ds} set: "
+            + ", ".join(f"{m} pairs for {name}" for name, m in per.items())
+            + f" (the others {TrainConfig.refine_history})."
             for ds, per in preset.refine_history.items()
-            for name, m in per.items()
+            if per
         ),
         "",
     ]

@@ -114,6 +114,7 @@ COMMANDS: dict[str, tuple[list[str], dict[str, object]]] = {
             "--patience": Int(0),
             "--refine-iters": Int(0),
             "--refine-samples": Int(0),
+            "--refine-history": Int(1, _limit("history")),
             "--samples": Int(10**30),  # only with --dataset uniform: any value is refused with --data
             "--data-seed": Int(10**30),  # the same
             "--lr": Float(0, None, True),

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -340,6 +342,18 @@ def test_refinement_on_a_subset_uses_the_same_samples_for_every_seed():
     want = a._loss(a.train_t, sel.expand(len(SEEDS), -1)).detach().double()
     assert torch.allclose(a._full_batch_closure()(), want, rtol=1e-12, atol=0.0)
     assert Trainer(_cfg("delan-structured", SEEDS), data).refine_indices().shape == (len(data["q"]),)
+
+
+@pytest.mark.parametrize(("name", "memory"), [("hnn-blackbox", 200), ("ffnn", 200), ("delan-structured", 50)])
+def test_model_prediction_preset_sets_each_models_lbfgs_memory(name, memory):
+    """The full preset's per-model L-BFGS memory reaches the optimiser: its pair buffer holds that
+    many (s, y) pairs per seed."""
+    from experiments.model_prediction import full_preset, train_config
+
+    cfg = train_config(full_preset(2), "character", name, progress=False)
+    small = dict(width=8, epochs=0, refine_iters=3, dtype="float64")
+    trainer = Trainer(dataclasses.replace(cfg, **small), _data())
+    assert cfg.refine_history == memory and trainer._make_lbfgs().pairs.shape[1] == 2 * memory
 
 
 def test_refinement_resume_equals_uninterrupted_run(tmp_path):
