@@ -100,6 +100,10 @@ class Preset:
     # held-out tau nMSE at this many log-spaced steps of each phase (the budget curves; 0: none)
     budget_points: int = 12
 
+    def memory(self, ds: str, name: str) -> int:
+        """L-BFGS memory (pairs) of model ``name`` on data set ``ds``."""
+        return self.refine_history.get(ds, {}).get(name, DEFAULT_HISTORY)
+
 
 def _per_model(value: int, **overrides: int) -> dict:
     return {m: overrides.get(m.replace("-", "_"), value) for m in MODELS if m != "sysid"} | {"sysid": 1}
@@ -311,7 +315,7 @@ def train_config(preset: Preset, ds: str, name: str, progress: bool = True):
         epochs=preset.epochs[ds].get(name, 100),
         refine_iters=preset.refine.get(ds, {}).get(name, 0),
         refine_samples=preset.refine_samples.get(ds, 0),
-        refine_history=preset.refine_history.get(ds, {}).get(name, DEFAULT_HISTORY),
+        refine_history=preset.memory(ds, name),
         lr=preset.lr,
         lr_schedule=preset.lr_schedule,
         lr_min=preset.lr_min,
@@ -348,9 +352,7 @@ def _estimated_cost(preset: Preset, ds: str, name: str, n: int) -> float:
     per_sample = {"delan-blackbox": 1.1, "hnn-blackbox": 0.9, "ffnn": 0.8, "sysid": 0.0}.get(name, 1.0)
     # a longer L-BFGS memory: +20 % per iteration for the black-box Hamiltonian and +33 % for the FF-NN
     # at 200 pairs against 50 (3 seeds, character set, one core)
-    memory = 1.0 + HISTORY_COST * (
-        preset.refine_history.get(ds, {}).get(name, DEFAULT_HISTORY) - DEFAULT_HISTORY
-    )
+    memory = 1.0 + HISTORY_COST * (preset.memory(ds, name) - DEFAULT_HISTORY)
     iters = preset.refine.get(ds, {}).get(name, 0)
     work = preset.epochs[ds].get(name, 100) * n + 1.1 * memory * iters * n_ref
     return per_sample * work
